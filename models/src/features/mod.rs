@@ -1,0 +1,1 @@
+//! (features: filled in by its owner.)

@@ -1,0 +1,1 @@
+//! (kinematics: filled in by its owner.)

@@ -1,0 +1,1 @@
+//! (normalize: filled in by its owner.)

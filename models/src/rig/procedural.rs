@@ -1,0 +1,1 @@
+//! (procedural: filled in by its owner.)

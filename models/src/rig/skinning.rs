@@ -1,0 +1,1 @@
+//! (skinning: filled in by its owner.)

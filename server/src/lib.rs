@@ -1,0 +1,1 @@
+//! vips gRPC server.
