@@ -1,0 +1,407 @@
+//! The rig store: content-addressed rigs in an LRU with a memory bound, persisted to a local
+//! directory so a restart keeps them. On disk a rig is its source: the uploaded GLB bytes
+//! (`<id>.glb`) or, for a structured rig, the built rig as JSON (`<id>.rig.json`). Loading
+//! re-imports the source and checks that it still hashes to its id.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use models::pose_space::PreparedPoseRig;
+use models::rig::Rig;
+use models::rig::import::{ImportOptions, import_rig};
+
+use crate::metrics::Metrics;
+use crate::request::{Limits, RequestError};
+use crate::worker::{Worker, WorkerError};
+
+/// Why the store could not produce a rig.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The client's rig is invalid (corrupt file, over a limit, ...).
+    #[error(transparent)]
+    Request(#[from] RequestError),
+    /// The model could not prepare the rig.
+    #[error("preparing the rig: {0}")]
+    Worker(#[from] WorkerError),
+    /// Disk I/O failed.
+    #[error("rig store I/O on {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// A persisted rig no longer loads (or no longer hashes to its id).
+    #[error("persisted rig {id} is unreadable: {reason}")]
+    Corrupt {
+        /// The rig id.
+        id: String,
+        /// What failed.
+        reason: String,
+    },
+    /// A blocking task failed to run.
+    #[error("background task failed: {0}")]
+    Task(String),
+}
+
+/// A rig ready for the model: the rig and the model's per-rig cache.
+pub struct StoredRig {
+    /// Content-addressed id.
+    pub id: String,
+    /// The rig.
+    pub rig: Arc<Rig>,
+    /// The model's per-rig cache.
+    pub prepared: Arc<PreparedPoseRig>,
+    /// Estimated memory use, bytes.
+    pub bytes: usize,
+}
+
+/// A rig's persisted form.
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// GLB bytes, re-imported on load.
+    Glb(Arc<[u8]>),
+    /// A structured rig, stored as its JSON.
+    Structured,
+}
+
+/// Where a lookup found its rig (for metrics).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Found {
+    /// In memory.
+    Memory,
+    /// On disk, re-imported.
+    Disk,
+}
+
+struct Lru {
+    entries: HashMap<String, (Arc<StoredRig>, u64)>,
+    bytes: usize,
+    tick: u64,
+}
+
+/// The rig store.
+pub struct RigStore {
+    lru: Mutex<Lru>,
+    mem_limit: usize,
+    dir: Option<PathBuf>,
+    disk_limit: u64,
+    limits: Limits,
+    worker: Worker,
+    metrics: Arc<Metrics>,
+}
+
+impl RigStore {
+    /// A store with a memory bound, optionally persisted under `dir` (created if missing).
+    pub fn new(
+        mem_limit: usize,
+        dir: Option<PathBuf>,
+        disk_limit: u64,
+        limits: Limits,
+        worker: Worker,
+        metrics: Arc<Metrics>,
+    ) -> Result<RigStore, StoreError> {
+        if let Some(d) = &dir {
+            std::fs::create_dir_all(d).map_err(|source| StoreError::Io {
+                path: d.clone(),
+                source,
+            })?;
+        }
+        Ok(RigStore {
+            lru: Mutex::new(Lru {
+                entries: HashMap::new(),
+                bytes: 0,
+                tick: 0,
+            }),
+            mem_limit,
+            dir,
+            disk_limit,
+            limits,
+            worker,
+            metrics,
+        })
+    }
+
+    /// Looks a rig up by id: memory first, then disk. `field` names the request field for the
+    /// NOT_FOUND error.
+    pub async fn get(&self, field: &str, id: &str) -> Result<(Arc<StoredRig>, Found), StoreError> {
+        if let Some(hit) = self.memory_get(id) {
+            self.metrics.cache.with_label_values(&["memory_hit"]).inc();
+            return Ok((hit, Found::Memory));
+        }
+        let Some((path, is_glb)) = self.persisted_path(id) else {
+            self.metrics.cache.with_label_values(&["miss"]).inc();
+            return Err(RequestError::RigNotFound {
+                field: field.to_string(),
+                id: id.to_string(),
+            }
+            .into());
+        };
+        let id_owned = id.to_string();
+        let limits = self.limits.clone();
+        let rig = blocking(move || load_persisted(&path, is_glb, &id_owned, &limits)).await??;
+        self.metrics.cache.with_label_values(&["disk_hit"]).inc();
+        let stored = self.admit(id.to_string(), rig).await?;
+        Ok((stored, Found::Disk))
+    }
+
+    /// Imports GLB bytes (on a blocking thread) and stores the rig. `field` names the bytes'
+    /// request field in errors.
+    pub async fn put_glb(
+        &self,
+        field: &str,
+        bytes: Arc<[u8]>,
+        name: &str,
+    ) -> Result<Arc<StoredRig>, StoreError> {
+        let field_owned = field.to_string();
+        let name = name.to_string();
+        let limits = self.limits.clone();
+        let b = bytes.clone();
+        let rig = blocking(move || import_checked(&field_owned, &b, &name, &limits)).await??;
+        self.put(rig, Source::Glb(bytes)).await
+    }
+
+    /// Stores a rig (already validated) and persists its source.
+    pub async fn put(&self, rig: Rig, source: Source) -> Result<Arc<StoredRig>, StoreError> {
+        let id = rig.content_id();
+        if let Some(hit) = self.memory_get(&id) {
+            self.metrics.cache.with_label_values(&["memory_hit"]).inc();
+            return Ok(hit);
+        }
+        self.metrics.cache.with_label_values(&["insert"]).inc();
+        if let Some(dir) = self.dir.clone() {
+            let payload = match &source {
+                Source::Glb(b) => Payload::Glb(b.clone()),
+                Source::Structured => Payload::Json(
+                    serde_json::to_vec(&rig)
+                        .map_err(|e| StoreError::Task(format!("serialising the rig: {e}")))?,
+                ),
+            };
+            let id2 = id.clone();
+            let limit = self.disk_limit;
+            blocking(move || persist(&dir, &id2, payload, limit)).await??;
+        }
+        self.admit(id, rig).await
+    }
+
+    fn memory_get(&self, id: &str) -> Option<Arc<StoredRig>> {
+        let mut lru = self.lru.lock().unwrap_or_else(|p| p.into_inner());
+        lru.tick += 1;
+        let tick = lru.tick;
+        lru.entries.get_mut(id).map(|(rig, used)| {
+            *used = tick;
+            rig.clone()
+        })
+    }
+
+    /// Prepares a rig on the model thread and inserts it into memory, evicting the least
+    /// recently used rigs beyond the memory bound (the newest stays even if alone it is over).
+    async fn admit(&self, id: String, rig: Rig) -> Result<Arc<StoredRig>, StoreError> {
+        let rig = Arc::new(rig);
+        let prepared = self.worker.prepare(rig.clone()).await?;
+        let bytes = rig_bytes(&rig);
+        let stored = Arc::new(StoredRig {
+            id: id.clone(),
+            rig,
+            prepared,
+            bytes,
+        });
+        let mut lru = self.lru.lock().unwrap_or_else(|p| p.into_inner());
+        lru.tick += 1;
+        let tick = lru.tick;
+        if let Some((old, _)) = lru.entries.insert(id.clone(), (stored.clone(), tick)) {
+            lru.bytes -= old.bytes;
+        }
+        lru.bytes += bytes;
+        while lru.bytes > self.mem_limit && lru.entries.len() > 1 {
+            let Some(victim) = lru
+                .entries
+                .iter()
+                .filter(|(k, _)| **k != id)
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| k.clone())
+            else {
+                break;
+            };
+            if let Some((old, _)) = lru.entries.remove(&victim) {
+                lru.bytes -= old.bytes;
+                self.metrics.cache.with_label_values(&["evict"]).inc();
+            }
+        }
+        self.metrics.cache_bytes.set(lru.bytes as i64);
+        self.metrics.cache_rigs.set(lru.entries.len() as i64);
+        Ok(stored)
+    }
+
+    fn persisted_path(&self, id: &str) -> Option<(PathBuf, bool)> {
+        // `id` was validated as 64 hex characters at the edge, so it is a safe file name.
+        let dir = self.dir.as_ref()?;
+        let glb = dir.join(format!("{id}.glb"));
+        if glb.is_file() {
+            return Some((glb, true));
+        }
+        let json = dir.join(format!("{id}.rig.json"));
+        json.is_file().then_some((json, false))
+    }
+}
+
+enum Payload {
+    Glb(Arc<[u8]>),
+    Json(Vec<u8>),
+}
+
+/// Imports GLB bytes and checks the rig against the server's limits.
+fn import_checked(
+    field: &str,
+    bytes: &[u8],
+    name: &str,
+    limits: &Limits,
+) -> Result<Rig, RequestError> {
+    let name = if name.is_empty() { "rig" } else { name };
+    let rig = import_rig(bytes, name, &ImportOptions::default())
+        .map_err(|e| RequestError::invalid(field, format!("not a usable glTF rig: {e}")))?;
+    check_rig(field, &rig, limits)?;
+    Ok(rig)
+}
+
+/// Limits every rig must meet, whatever its source.
+pub fn check_rig(field: &str, rig: &Rig, limits: &Limits) -> Result<(), RequestError> {
+    if rig.joints.len() > limits.max_joints {
+        return Err(RequestError::invalid(
+            field,
+            format!(
+                "{} skin joints is over the limit of {}",
+                rig.joints.len(),
+                limits.max_joints
+            ),
+        ));
+    }
+    if rig.nodes.is_empty() {
+        return Err(RequestError::invalid(field, "the rig has no model nodes"));
+    }
+    if rig.nodes.len() > limits.max_nodes {
+        return Err(RequestError::invalid(
+            field,
+            format!(
+                "{} model nodes is over the limit of {}",
+                rig.nodes.len(),
+                limits.max_nodes
+            ),
+        ));
+    }
+    let vertices = rig.mesh.as_ref().map_or(0, |m| m.positions.len());
+    if vertices > limits.max_vertices {
+        return Err(RequestError::invalid(
+            field,
+            format!(
+                "{vertices} vertices is over the limit of {}",
+                limits.max_vertices
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn load_persisted(path: &Path, is_glb: bool, id: &str, limits: &Limits) -> Result<Rig, StoreError> {
+    let bytes = std::fs::read(path).map_err(|source| StoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let corrupt = |reason: String| StoreError::Corrupt {
+        id: id.to_string(),
+        reason,
+    };
+    let rig = if is_glb {
+        // The display name is not part of the id.
+        import_checked("rig", &bytes, "rig", limits).map_err(|e| corrupt(e.to_string()))?
+    } else {
+        serde_json::from_slice::<Rig>(&bytes).map_err(|e| corrupt(e.to_string()))?
+    };
+    let actual = rig.content_id();
+    if actual != id {
+        return Err(corrupt(format!("it now hashes to {actual}")));
+    }
+    Ok(rig)
+}
+
+fn persist(dir: &Path, id: &str, payload: Payload, disk_limit: u64) -> Result<(), StoreError> {
+    let (name, bytes): (String, &[u8]) = match &payload {
+        Payload::Glb(b) => (format!("{id}.glb"), b),
+        Payload::Json(b) => (format!("{id}.rig.json"), b),
+    };
+    let path = dir.join(&name);
+    if path.is_file() {
+        return Ok(());
+    }
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| StoreError::Io { path, source }
+    };
+    // Write then rename, so a crash never leaves a half-written rig under its final name.
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    enforce_disk_limit(dir, &path, disk_limit).map_err(io(dir))
+}
+
+/// Deletes the oldest persisted rigs (by modification time) until the directory fits.
+fn enforce_disk_limit(dir: &Path, keep: &Path, limit: u64) -> std::io::Result<()> {
+    let mut files = Vec::new();
+    let mut total = 0u64;
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let meta = entry.metadata()?;
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if !meta.is_file() || !(name.ends_with(".glb") || name.ends_with(".rig.json")) {
+            continue;
+        }
+        total += meta.len();
+        files.push((meta.modified()?, meta.len(), entry.path()));
+    }
+    files.sort();
+    for (_, len, path) in files {
+        if total <= limit {
+            break;
+        }
+        if path == keep {
+            continue;
+        }
+        std::fs::remove_file(&path)?;
+        total -= len;
+    }
+    Ok(())
+}
+
+/// A rough resident size of a rig: what the LRU bound counts.
+fn rig_bytes(rig: &Rig) -> usize {
+    let joints = rig
+        .joints
+        .iter()
+        .map(|j| std::mem::size_of_val(j) + j.name.len())
+        .sum::<usize>();
+    let mesh = rig.mesh.as_ref().map_or(0, |m| {
+        m.positions.len() * 24
+            + m.triangles.len() * 12
+            + m.influences.offsets.len() * 4
+            + m.influences.joints.len() * 6
+    });
+    let clips = rig
+        .clips
+        .iter()
+        .map(|c| c.frames.iter().map(|f| f.len() * 12).sum::<usize>())
+        .sum::<usize>();
+    let source = rig.source_glb.as_ref().map_or(0, |b| b.len());
+    // The model's per-rig cache holds a few feature and relation tables per node pair.
+    let prepared = rig.nodes.len() * rig.nodes.len() * 64 + rig.nodes.len() * 2048;
+    joints + mesh + clips + source + prepared + std::mem::size_of::<Rig>()
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, StoreError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| StoreError::Task(e.to_string()))
+}
