@@ -9,5 +9,6 @@ pub mod diffusion;
 pub mod eval;
 pub mod features;
 pub mod net;
+pub mod pose_json;
 pub mod rig;
 pub mod train;
