@@ -1,0 +1,230 @@
+//! Training augmentations on one (rig, frame) sample: a random yaw about +Y, AnyTop-style
+//! topology changes (drop some end effectors; insert a mid-joint into a single-child bone),
+//! done before features are computed so the skeleton descriptors follow the new topology.
+
+use glam::{Quat, Vec3};
+use rand::Rng;
+
+use crate::features::MESH_DIM;
+
+/// One training example before features: a skeleton in the normalised frame and one frame's
+/// node offsets from rest.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sample {
+    /// Normalised rest positions of the nodes.
+    pub rest: Vec<Vec3>,
+    /// Parent of each node (index into the nodes, smaller than the node's own index).
+    pub parents: Vec<Option<usize>>,
+    /// Mesh features per node, or `None` for a skeleton-only rig.
+    pub mesh: Option<Vec<[f32; MESH_DIM]>>,
+    /// The frame's offsets from rest, per node.
+    pub offsets: Vec<Vec3>,
+}
+
+/// Augmentation probabilities.
+#[derive(Clone, Debug)]
+pub struct AugmentOptions {
+    /// Apply a uniform random yaw.
+    pub yaw: bool,
+    /// Probability that a sample loses some end effectors.
+    pub drop_leaves: f32,
+    /// Share of the leaves dropped when it does (at least one).
+    pub drop_leaf_share: f32,
+    /// Probability that a sample gets a mid-joint inserted into a single-child bone.
+    pub insert_mid: f32,
+}
+
+impl Default for AugmentOptions {
+    fn default() -> Self {
+        AugmentOptions {
+            yaw: true,
+            drop_leaves: 0.25,
+            drop_leaf_share: 0.25,
+            insert_mid: 0.25,
+        }
+    }
+}
+
+/// Rotates the rest pose, offsets and (through the caller, via
+/// [`crate::features::rotate_yaw`]) the features by `yaw` about +Y. The normalised frame's origin
+/// lies on the root's vertical axis, so the rotation keeps it there.
+pub fn rotate(sample: &mut Sample, yaw: f32) {
+    let q = Quat::from_rotation_y(yaw);
+    for p in sample.rest.iter_mut().chain(sample.offsets.iter_mut()) {
+        *p = q * *p;
+    }
+    if let Some(mesh) = sample.mesh.as_mut() {
+        for m in mesh.iter_mut() {
+            for s in [
+                crate::features::mesh::MEAN_POSITION,
+                crate::features::mesh::MEAN_NORMAL,
+            ] {
+                let v = q * Vec3::new(m[s], m[s + 1], m[s + 2]);
+                m[s..s + 3].copy_from_slice(&v.to_array());
+            }
+        }
+    }
+}
+
+/// Removes the nodes with `drop[i]` set. Only leaves may be dropped, so no node loses its
+/// parent; the remaining nodes keep their order.
+pub fn drop_nodes(sample: &mut Sample, drop: &[bool]) {
+    let mut new_index = vec![None; sample.rest.len()];
+    let mut next = 0;
+    for (i, d) in drop.iter().enumerate() {
+        if !d {
+            new_index[i] = Some(next);
+            next += 1;
+        }
+    }
+    let keep = |i: &usize| !drop.get(*i).copied().unwrap_or(false);
+    let filter = |v: &[Vec3]| -> Vec<Vec3> {
+        v.iter()
+            .enumerate()
+            .filter(|(i, _)| keep(i))
+            .map(|(_, p)| *p)
+            .collect()
+    };
+    sample.rest = filter(&sample.rest);
+    sample.offsets = filter(&sample.offsets);
+    sample.parents = (0..drop.len())
+        .filter(keep)
+        .map(|i| sample.parents[i].and_then(|p| new_index[p]))
+        .collect();
+    if let Some(mesh) = sample.mesh.as_mut() {
+        *mesh = mesh
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| keep(i))
+            .map(|(_, m)| *m)
+            .collect();
+    }
+}
+
+/// Inserts a node halfway along the bone from `child`'s parent to `child`. The new node moves
+/// rigidly with that bone (its offset is the mean of both ends) and takes the mean of their mesh
+/// features. Does nothing for a root.
+pub fn insert_mid_joint(sample: &mut Sample, child: usize) {
+    let Some(parent) = sample.parents.get(child).copied().flatten() else {
+        return;
+    };
+    let rest = (sample.rest[parent] + sample.rest[child]) * 0.5;
+    let offset = (sample.offsets[parent] + sample.offsets[child]) * 0.5;
+    // The new node takes index `child`; every index ≥ child shifts by one.
+    let shift = |p: usize| if p >= child { p + 1 } else { p };
+    let mut parents: Vec<Option<usize>> = sample.parents.iter().map(|p| p.map(shift)).collect();
+    parents[child] = Some(child); // child (now at child + 1) hangs under the new node
+    parents.insert(child, Some(parent));
+    sample.parents = parents;
+    sample.rest.insert(child, rest);
+    sample.offsets.insert(child, offset);
+    if let Some(mesh) = sample.mesh.as_mut() {
+        let mut m = [0.0; MESH_DIM];
+        for (k, v) in m.iter_mut().enumerate() {
+            *v = 0.5 * (mesh[parent][k] + mesh[child][k]);
+        }
+        mesh.insert(child, m);
+    }
+}
+
+/// Applies the random augmentations of `opts` to `sample` and returns the yaw it applied (the
+/// caller rotates anything else that depends on direction).
+pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -> f32 {
+    let n = sample.rest.len();
+    let mut children = vec![0usize; n];
+    for p in sample.parents.iter().flatten() {
+        children[*p] += 1;
+    }
+    if n > 3 && rng.random::<f32>() < opts.drop_leaves {
+        let leaves: Vec<usize> = (0..n)
+            .filter(|&i| children[i] == 0 && sample.parents[i].is_some())
+            .collect();
+        // Keep at least two thirds of the nodes so the skeleton stays recognisable.
+        let budget = ((leaves.len() as f32 * opts.drop_leaf_share).ceil() as usize).min(n / 3);
+        let mut drop = vec![false; n];
+        for _ in 0..budget {
+            if let Some(&l) = leaves.get(rng.random_range(0..leaves.len().max(1))) {
+                drop[l] = true;
+            }
+        }
+        if drop.iter().any(|&d| d) {
+            drop_nodes(sample, &drop);
+        }
+    }
+    if rng.random::<f32>() < opts.insert_mid {
+        let n = sample.rest.len();
+        let mut children = vec![0usize; n];
+        for p in sample.parents.iter().flatten() {
+            children[*p] += 1;
+        }
+        let candidates: Vec<usize> = (0..n)
+            .filter(|&i| {
+                sample.parents[i].is_some_and(|p| {
+                    children[p] == 1 && sample.rest[p].distance(sample.rest[i]) > 1e-4
+                })
+            })
+            .collect();
+        if !candidates.is_empty() {
+            let c = candidates[rng.random_range(0..candidates.len())];
+            insert_mid_joint(sample, c);
+        }
+    }
+    let yaw = if opts.yaw {
+        rng.random_range(0.0..std::f32::consts::TAU)
+    } else {
+        0.0
+    };
+    if yaw != 0.0 {
+        rotate(sample, yaw);
+    }
+    yaw
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn chain() -> Sample {
+        Sample {
+            rest: vec![Vec3::ZERO, Vec3::Y, Vec3::new(0.0, 2.0, 0.0), Vec3::X],
+            parents: vec![None, Some(0), Some(1), Some(0)],
+            mesh: Some(vec![[0.0; MESH_DIM], [1.0; MESH_DIM], [3.0; MESH_DIM], [5.0; MESH_DIM]]),
+            offsets: vec![Vec3::ZERO, Vec3::X, Vec3::new(2.0, 0.0, 0.0), Vec3::Z],
+        }
+    }
+
+    #[test]
+    fn mid_joint_splits_the_bone() {
+        let mut s = chain();
+        insert_mid_joint(&mut s, 2);
+        assert_eq!(s.parents, vec![None, Some(0), Some(1), Some(2), Some(0)]);
+        assert_eq!(s.rest[2], Vec3::new(0.0, 1.5, 0.0));
+        assert_eq!(s.offsets[2], Vec3::new(1.5, 0.0, 0.0));
+        assert_eq!(s.mesh.as_ref().unwrap()[2][0], 2.0);
+        assert_eq!(s.rest[3], Vec3::new(0.0, 2.0, 0.0));
+    }
+
+    #[test]
+    fn dropping_a_leaf_reindexes_parents() {
+        let mut s = chain();
+        drop_nodes(&mut s, &[false, false, true, false]);
+        assert_eq!(s.parents, vec![None, Some(0), Some(0)]);
+        assert_eq!(s.rest[2], Vec3::X);
+        assert_eq!(s.mesh.as_ref().unwrap().len(), 3);
+    }
+
+    #[test]
+    fn yaw_keeps_lengths_and_parent_order() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..50 {
+            let mut s = chain();
+            augment(&mut s, &AugmentOptions::default(), &mut rng);
+            for (i, p) in s.parents.iter().enumerate() {
+                assert!(p.is_none_or(|p| p < i));
+            }
+            assert_eq!(s.rest.len(), s.offsets.len());
+            assert_eq!(s.rest[0].length(), 0.0, "root stays on the yaw axis");
+        }
+    }
+}

@@ -1,0 +1,256 @@
+//! Builds the training set from a folder of rigs: each rig's model nodes, normalised rest pose,
+//! mesh features and per-clip frames as normalised offsets, after the root's horizontal motion
+//! is removed and static clips are filtered out (DESIGN.md §2, paper supplement).
+
+use std::path::Path;
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+use super::split::{Split, split_of};
+use super::{DataError, ManifestEntry};
+use crate::features::{MESH_DIM, mesh_features};
+use crate::rig::Rig;
+use crate::rig::import::{ImportOptions, import_rig};
+use crate::rig::normalize::{Normalizer, is_static_clip, remove_root_horizontal_motion};
+
+/// How to build the dataset.
+#[derive(Clone, Debug)]
+pub struct BuildOptions {
+    /// Frames per second at which clips are sampled (10 by default, as in training).
+    pub fps: f32,
+    /// Drop clips that the paper's static-clip filter flags.
+    pub filter_static: bool,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            fps: 10.0,
+            filter_static: true,
+        }
+    }
+}
+
+/// One clip's frames inside [`RigRecord::offsets`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClipSpan {
+    /// The clip's name.
+    pub name: String,
+    /// Index of its first frame.
+    pub start: usize,
+    /// Number of frames.
+    pub len: usize,
+}
+
+/// One rig of the dataset, in the model's normalised frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RigRecord {
+    /// Path of the file relative to the rigs folder.
+    pub path: String,
+    /// Skeleton family.
+    pub family: String,
+    /// Lineage (the split unit).
+    pub lineage: String,
+    /// Train or dev.
+    pub split: Split,
+    /// Parent of each model node (index into the node list).
+    pub parents: Vec<Option<usize>>,
+    /// Normalised rest positions of the nodes.
+    pub rest: Vec<[f32; 3]>,
+    /// Mesh features per node, or `None` for a skeleton-only rig.
+    pub mesh: Option<Vec<[f32; MESH_DIM]>>,
+    /// Clips kept after filtering.
+    pub clips: Vec<ClipSpan>,
+    /// Every kept frame as node offsets from rest, normalised frame (not yet divided by σ_P).
+    pub offsets: Vec<Vec<[f32; 3]>>,
+}
+
+/// What happened to each file and clip while building.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BuildReport {
+    /// Files listed in the manifest.
+    pub files: usize,
+    /// Files imported.
+    pub imported: usize,
+    /// Files that failed to import, with the error.
+    pub failed: Vec<(String, String)>,
+    /// Files with no usable clips (unanimated, or every clip static).
+    pub without_clips: usize,
+    /// Clips kept.
+    pub clips_kept: usize,
+    /// Clips dropped by the static-clip filter.
+    pub clips_static: usize,
+    /// Frames kept.
+    pub frames: usize,
+}
+
+/// The built dataset.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Dataset {
+    /// Rigs with at least one kept clip.
+    pub rigs: Vec<RigRecord>,
+    /// σ_P: the mean offset length of any node from its rest position over the training split's
+    /// frames (normalised units). Targets are offsets / σ_P.
+    pub sigma_p: f32,
+    /// The build log.
+    pub report: BuildReport,
+}
+
+impl Dataset {
+    /// The rigs of one split.
+    pub fn split(&self, split: Split) -> impl Iterator<Item = &RigRecord> {
+        self.rigs.iter().filter(move |r| r.split == split)
+    }
+}
+
+/// Normalised node data of one imported rig, independent of its clips; shared by the dataset
+/// builder, the facade and evaluation.
+pub struct NormalisedRig {
+    /// The normaliser from the rig's rest pose.
+    pub normalizer: Normalizer,
+    /// Normalised rest positions of the nodes.
+    pub rest: Vec<Vec3>,
+    /// Mesh features per node, when the rig has a mesh.
+    pub mesh: Option<Vec<[f32; MESH_DIM]>>,
+}
+
+impl NormalisedRig {
+    /// Normalises a rig's rest pose and computes its mesh features.
+    pub fn new(rig: &Rig) -> NormalisedRig {
+        let normalizer = Normalizer::from_rig(rig);
+        let rest = rig
+            .node_rest_positions()
+            .into_iter()
+            .map(|p| normalizer.to_model(p))
+            .collect();
+        let mesh = mesh_features(rig, |p| normalizer.to_model(p));
+        NormalisedRig {
+            normalizer,
+            rest,
+            mesh,
+        }
+    }
+}
+
+/// Turns a rig's clips into kept clip spans and normalised node offsets.
+fn clip_offsets(
+    rig: &Rig,
+    norm: &NormalisedRig,
+    opts: &BuildOptions,
+    report: &mut BuildReport,
+) -> (Vec<ClipSpan>, Vec<Vec<[f32; 3]>>) {
+    let root = rig.node_parents.iter().position(Option::is_none);
+    let mut spans = Vec::new();
+    let mut offsets = Vec::new();
+    for clip in &rig.clips {
+        let mut frames: Vec<Vec<Vec3>> = clip
+            .frames
+            .iter()
+            .map(|f| {
+                rig.nodes
+                    .iter()
+                    .map(|&j| norm.normalizer.to_model(f.get(j).copied().unwrap_or(Vec3::ZERO)))
+                    .collect()
+            })
+            .collect();
+        if let Some(r) = root {
+            remove_root_horizontal_motion(&mut frames, r, norm.rest[r]);
+        }
+        if frames.is_empty() || (opts.filter_static && is_static_clip(&frames)) {
+            report.clips_static += usize::from(!frames.is_empty());
+            continue;
+        }
+        spans.push(ClipSpan {
+            name: clip.name.clone(),
+            start: offsets.len(),
+            len: frames.len(),
+        });
+        for f in frames {
+            offsets.push(
+                f.iter()
+                    .zip(&norm.rest)
+                    .map(|(p, r)| (*p - *r).to_array())
+                    .collect(),
+            );
+        }
+    }
+    (spans, offsets)
+}
+
+/// Builds the dataset from the files of `entries` under `rigs_dir`. Files that fail to import
+/// are logged in the report and skipped; so are files without a usable clip.
+pub fn build_dataset(
+    rigs_dir: &Path,
+    entries: &[ManifestEntry],
+    opts: &BuildOptions,
+) -> Result<Dataset, DataError> {
+    let mut report = BuildReport {
+        files: entries.len(),
+        ..Default::default()
+    };
+    let import_opts = ImportOptions {
+        fps: opts.fps,
+        ..ImportOptions::dataset()
+    };
+    let mut rigs = Vec::new();
+    for entry in entries {
+        let path = rigs_dir.join(&entry.path);
+        let bytes = std::fs::read(&path).map_err(|source| DataError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let rig = match import_rig(&bytes, &entry.path, &import_opts) {
+            Ok(rig) => rig,
+            Err(e) => {
+                tracing::warn!(file = %entry.path, error = %e, "skipping file");
+                report.failed.push((entry.path.clone(), e.to_string()));
+                continue;
+            }
+        };
+        report.imported += 1;
+        let norm = NormalisedRig::new(&rig);
+        let (clips, offsets) = clip_offsets(&rig, &norm, opts, &mut report);
+        if clips.is_empty() {
+            report.without_clips += 1;
+            continue;
+        }
+        report.clips_kept += clips.len();
+        report.frames += offsets.len();
+        rigs.push(RigRecord {
+            path: entry.path.clone(),
+            family: entry.family.clone(),
+            lineage: entry.lineage.clone(),
+            split: split_of(entry),
+            parents: rig.node_parents.clone(),
+            rest: norm.rest.iter().map(|p| p.to_array()).collect(),
+            mesh: norm.mesh,
+            clips,
+            offsets,
+        });
+    }
+    let sigma_p = mean_offset_length(rigs.iter().filter(|r| r.split == Split::Train));
+    Ok(Dataset {
+        rigs,
+        sigma_p,
+        report,
+    })
+}
+
+/// Mean length of every node offset over every frame of `rigs` (σ_P); 1 when there are none.
+pub fn mean_offset_length<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> f32 {
+    let (mut sum, mut count) = (0f64, 0u64);
+    for r in rigs {
+        for f in &r.offsets {
+            for o in f {
+                sum += Vec3::from_array(*o).length() as f64;
+                count += 1;
+            }
+        }
+    }
+    if count == 0 || sum <= 0.0 {
+        1.0
+    } else {
+        (sum / count as f64) as f32
+    }
+}
