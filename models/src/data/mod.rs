@@ -2,12 +2,12 @@
 //! compact on-disk cache, augmentation and family-balanced batching.
 
 pub mod augment;
-pub mod builder;
+// `builder` joins once rig import and normalisation land on main.
+// pub mod builder;
 pub mod manifest;
 pub mod split;
-pub mod store;
+// pub mod store;
 
-pub use builder::{BuildOptions, BuildReport, Dataset, RigRecord, build_dataset};
 pub use manifest::{ManifestEntry, read_manifest};
 
 /// Errors of the data layer.

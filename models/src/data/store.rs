@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use super::{DataError, Dataset, RigRecord};
+use super::DataError;
+use super::builder::{Dataset, RigRecord};
 use crate::features::MESH_DIM;
 
 /// Bumped whenever the builder's output changes meaning, so stale caches are rebuilt.

@@ -1,1 +1,7 @@
-//! (train: filled in by its owner.)
+//! Training: the optimiser, the weight average, and the trainer loop behind `vips-train`.
+
+pub mod ema;
+pub mod optim;
+// pub mod trainer; (joins with the data builder)
+
+

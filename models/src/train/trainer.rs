@@ -1,0 +1,530 @@
+//! The trainer behind `vips-train`: family-balanced batches of augmented (rig, frame) samples,
+//! the diffusion loss on x0, AdamW with warm-up and cosine decay, EMA weights, gradient
+//! clipping, checkpoints that resume exactly, progress lines and periodic dev evaluation.
+//!
+//! Reproducibility: the random state of step `s` is derived from `(seed, s)` alone, so a run
+//! resumed from a checkpoint draws the same batches as one that never stopped.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use glam::Vec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::ema::Ema;
+use super::optim::{AdamW, AdamWConfig};
+use crate::data::augment::{AugmentOptions, Sample, augment};
+use crate::data::builder::{Dataset, RigRecord};
+use crate::data::split::Split;
+use crate::features::{FEATURE_DIM, node_features};
+use crate::net::{Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
+
+/// Errors of the trainer.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A tensor operation failed.
+    #[error("tensor: {0}")]
+    Tensor(#[from] candle_core::Error),
+    /// The network refused its input.
+    #[error("net: {0}")]
+    Net(#[from] crate::net::NetError),
+    /// A checkpoint could not be read or written.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// The dataset has nothing to train on.
+    #[error("dataset: {0}")]
+    Data(String),
+}
+
+/// Everything that defines a training run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The architecture.
+    pub model: DenoiserConfig,
+    /// The optimiser and its schedule (`optim.total` is the run's step count).
+    pub optim: AdamWConfig,
+    /// Rows per batch.
+    pub batch: usize,
+    /// Seed of every random draw.
+    pub seed: u64,
+    /// EMA decay.
+    pub ema_decay: f64,
+    /// Train on the dev split too (for the shipped model after the dev run).
+    pub include_dev: bool,
+    /// Probability per row of zeroing the whole mesh part of the features.
+    pub mesh_dropout: f32,
+    /// Probability per row and feature dimension of zeroing it.
+    pub feature_dropout: f32,
+    /// Steps between progress lines.
+    pub log_every: u64,
+    /// Steps between dev evaluations.
+    pub eval_every: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Topology and yaw augmentation.
+    #[serde(skip, default)]
+    pub augment: AugmentOptions,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            model: DenoiserConfig {
+                d_model: 128,
+                layers: 4,
+                heads: 4,
+                ffn: 256,
+                feature_dim: FEATURE_DIM,
+                ..DenoiserConfig::default()
+            },
+            optim: AdamWConfig::default(),
+            batch: 32,
+            seed: 1,
+            ema_decay: 0.999,
+            include_dev: false,
+            mesh_dropout: 0.1,
+            feature_dropout: 0.05,
+            log_every: 50,
+            eval_every: 1000,
+            checkpoint_every: 500,
+            augment: AugmentOptions::default(),
+        }
+    }
+}
+
+/// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
+/// standard deviation floored so constant dimensions do not blow up).
+pub fn feature_stats<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> (Vec<f32>, Vec<f32>) {
+    let mut sum = vec![0f64; FEATURE_DIM];
+    let mut sq = vec![0f64; FEATURE_DIM];
+    let mut n = 0f64;
+    for r in rigs {
+        let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
+        for f in node_features(&rest, &r.parents, r.mesh.as_deref()) {
+            for (k, v) in f.iter().enumerate() {
+                sum[k] += *v as f64;
+                sq[k] += (*v as f64).powi(2);
+            }
+            n += 1.0;
+        }
+    }
+    let n = n.max(1.0);
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(s, m)| ((s / n - (*m as f64).powi(2)).max(0.0).sqrt() as f32).max(1e-2))
+        .collect();
+    (mean, std)
+}
+
+/// One prepared batch: per-row conditions, clean targets and the row sizes.
+struct Batch {
+    conds: Vec<RigCondition>,
+    x0: Tensor,
+    mask: Tensor,
+    t: Tensor,
+    noise: Tensor,
+}
+
+/// Persistent trainer state beside the checkpoint tensors.
+#[derive(Serialize, Deserialize)]
+struct CheckpointState {
+    step: u64,
+    config: TrainConfig,
+    meta: ModelMeta,
+    /// Wall seconds spent training so far, over every resume.
+    wall_s: f64,
+}
+
+/// The trainer.
+pub struct Trainer {
+    /// The run's configuration.
+    pub cfg: TrainConfig,
+    /// σ_P, feature statistics and provenance written with the weights.
+    pub meta: ModelMeta,
+    device: Device,
+    varmap: VarMap,
+    model: Denoiser,
+    opt: AdamW,
+    ema: Ema,
+    /// Training rigs grouped by family (indices into `rigs`).
+    families: Vec<Vec<usize>>,
+    rigs: Vec<RigRecord>,
+    dev: Vec<RigRecord>,
+    dir: PathBuf,
+    /// Wall seconds spent training so far.
+    pub wall_s: f64,
+}
+
+impl Trainer {
+    /// A trainer over `ds` writing to `dir`; resumes from `dir/checkpoint` when it exists.
+    pub fn new(ds: &Dataset, cfg: TrainConfig, dir: &Path) -> Result<Trainer, TrainError> {
+        let device = Device::Cpu;
+        let rigs: Vec<RigRecord> = ds
+            .rigs
+            .iter()
+            .filter(|r| cfg.include_dev || r.split == Split::Train)
+            .cloned()
+            .collect();
+        let dev: Vec<RigRecord> = ds.split(Split::Dev).cloned().collect();
+        if rigs.is_empty() {
+            return Err(TrainError::Data("no training rigs".into()));
+        }
+        let mut by_family: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for (i, r) in rigs.iter().enumerate() {
+            by_family.entry(r.family.as_str()).or_default().push(i);
+        }
+        let families = by_family.into_values().collect();
+        let (feature_mean, feature_std) = feature_stats(rigs.iter());
+        let mut meta = ModelMeta::untrained(FEATURE_DIM);
+        meta.sigma_p = ds.sigma_p;
+        meta.feature_mean = feature_mean;
+        meta.feature_std = feature_std;
+        meta.name = "vips-posespace".into();
+        meta.version = env!("CARGO_PKG_VERSION").into();
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let mut model = Denoiser::new(vb, &cfg.model)?;
+        // Training needs the differentiable ops (candle's fused softmax/layer norm have no
+        // backward pass).
+        model.set_ops(Ops::Differentiable);
+        let vars = named_vars(&varmap);
+        let opt = AdamW::new(vars.clone(), cfg.optim.clone())?;
+        let ema = Ema::new(&vars, cfg.ema_decay)?;
+        let mut t = Trainer {
+            cfg,
+            meta,
+            device,
+            varmap,
+            model,
+            opt,
+            ema,
+            families,
+            rigs,
+            dev,
+            dir: dir.to_path_buf(),
+            wall_s: 0.0,
+        };
+        t.resume()?;
+        Ok(t)
+    }
+
+    /// Steps taken so far.
+    pub fn step(&self) -> u64 {
+        self.opt.step
+    }
+
+    /// Turns a stored rig and one of its frames into network inputs after augmentation.
+    fn row(
+        &self,
+        rig: &RigRecord,
+        frame: usize,
+        rng: &mut ChaCha8Rng,
+        train: bool,
+    ) -> Result<(RigCondition, Vec<Vec3>), TrainError> {
+        let mut s = Sample {
+            rest: rig.rest.iter().map(|p| Vec3::from_array(*p)).collect(),
+            parents: rig.parents.clone(),
+            mesh: rig.mesh.clone(),
+            offsets: rig.offsets[frame]
+                .iter()
+                .map(|p| Vec3::from_array(*p))
+                .collect(),
+        };
+        if train {
+            augment(&mut s, &self.cfg.augment, rng);
+            if rng.random::<f32>() < self.cfg.mesh_dropout {
+                s.mesh = None;
+            }
+        }
+        let raw = node_features(&s.rest, &s.parents, s.mesh.as_deref());
+        let mut feats = Vec::with_capacity(raw.len());
+        for f in &raw {
+            let mut f = self.meta.normalise_features(f)?;
+            if train {
+                for v in f.iter_mut() {
+                    if rng.random::<f32>() < self.cfg.feature_dropout {
+                        *v = 0.0;
+                    }
+                }
+            }
+            feats.push(f);
+        }
+        let rest: Vec<[f32; 3]> = s.rest.iter().map(|p| p.to_array()).collect();
+        let cond = RigCondition::new(&rest, &feats, &s.parents, &self.device)?;
+        let x0 = s.offsets.iter().map(|o| *o / self.meta.sigma_p).collect();
+        Ok((cond, x0))
+    }
+
+    /// Draws a family-balanced batch: family uniform, then rig, clip and frame uniform.
+    fn draw(&self, rng: &mut ChaCha8Rng) -> Result<Batch, TrainError> {
+        let mut rows = Vec::with_capacity(self.cfg.batch);
+        for _ in 0..self.cfg.batch {
+            let fam = &self.families[rng.random_range(0..self.families.len())];
+            let rig = &self.rigs[fam[rng.random_range(0..fam.len())]];
+            let clip = &rig.clips[rng.random_range(0..rig.clips.len())];
+            let frame = clip.start + rng.random_range(0..clip.len);
+            rows.push(self.row(rig, frame, rng, true)?);
+        }
+        let t: Vec<u32> = (0..rows.len())
+            .map(|_| rng.random_range(0..self.cfg.model.timesteps as u32))
+            .collect();
+        self.assemble(rows, t, rng)
+    }
+
+    /// Pads rows into batch tensors and draws their noise.
+    fn assemble(
+        &self,
+        rows: Vec<(RigCondition, Vec<Vec3>)>,
+        t: Vec<u32>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Batch, TrainError> {
+        let b = rows.len();
+        let jmax = rows.iter().map(|r| r.1.len()).max().unwrap_or(1);
+        let mut x0 = vec![0f32; b * jmax * 3];
+        let mut mask = vec![0f32; b * jmax * 3];
+        let mut noise = vec![0f32; b * jmax * 3];
+        for (i, (_, pose)) in rows.iter().enumerate() {
+            for (j, o) in pose.iter().enumerate() {
+                let k = (i * jmax + j) * 3;
+                x0[k..k + 3].copy_from_slice(&o.to_array());
+                mask[k..k + 3].fill(1.0);
+                for n in &mut noise[k..k + 3] {
+                    *n = StandardNormal.sample(rng);
+                }
+            }
+        }
+        let shape = (b, jmax, 3);
+        Ok(Batch {
+            conds: rows.into_iter().map(|r| r.0).collect(),
+            x0: Tensor::from_vec(x0, shape, &self.device)?,
+            mask: Tensor::from_vec(mask, shape, &self.device)?,
+            noise: Tensor::from_vec(noise, shape, &self.device)?,
+            t: Tensor::from_vec(t, b, &self.device)?,
+        })
+    }
+
+    /// The weighted x0 loss of a batch (EDM weighting 1/c_out², capped so the lowest noise
+    /// levels do not dominate).
+    fn loss(&self, batch: &Batch) -> Result<Tensor, TrainError> {
+        let prepared = batch
+            .conds
+            .iter()
+            .map(|c| self.model.prepare(c))
+            .collect::<Result<Vec<_>, _>>()?;
+        let refs: Vec<_> = prepared.iter().collect();
+        let ts: Vec<u32> = batch.t.to_vec1()?;
+        let schedule = self.model.schedule();
+        let mut sa = Vec::with_capacity(ts.len());
+        let mut sb = Vec::with_capacity(ts.len());
+        let mut w = Vec::with_capacity(ts.len());
+        for &t in &ts {
+            let a = schedule
+                .alpha_bar(Some(t as usize))
+                .map_err(|e| TrainError::Data(e.to_string()))?;
+            sa.push(a.sqrt() as f32);
+            sb.push((1.0 - a).sqrt() as f32);
+            let (_, _, c_out) = self.model.precondition(t as f32)?;
+            w.push((1.0 / (c_out * c_out).max(1e-6)).min(25.0));
+        }
+        let col = |v: Vec<f32>| Tensor::from_vec(v, (ts.len(), 1, 1), &self.device);
+        let x_t = (batch.x0.broadcast_mul(&col(sa)?)? + batch.noise.broadcast_mul(&col(sb)?)?)?;
+        let pred = self.model.forward(&refs, &x_t, &batch.t)?;
+        let err = ((pred - &batch.x0)?.sqr()? * &batch.mask)?;
+        let per_row = err.sum((1, 2))?;
+        let weighted = (per_row * Tensor::from_vec(w, ts.len(), &self.device)?)?;
+        let count = batch.mask.sum_all()?;
+        Ok(weighted.sum_all()?.broadcast_div(&count)?)
+    }
+
+    /// One optimiser step; returns the loss, gradient norm and learning rate.
+    pub fn train_step(&mut self) -> Result<(f32, f64, f64), TrainError> {
+        let step = self.opt.step;
+        let mut rng = step_rng(self.cfg.seed, step);
+        let batch = self.draw(&mut rng)?;
+        let loss = self.loss(&batch)?;
+        let grads = loss.backward()?;
+        let stats = self.opt.step(&grads)?;
+        self.ema.update(step)?;
+        Ok((loss.to_scalar::<f32>()?, stats.grad_norm, stats.lr))
+    }
+
+    /// The mean loss on a fixed set of dev samples (no augmentation, fixed timesteps), with the
+    /// current weights. `None` when there is no dev split in the data.
+    pub fn dev_loss(&self) -> Result<Option<f32>, TrainError> {
+        if self.dev.is_empty() {
+            return Ok(None);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(0xDE5);
+        let levels = [5u32, 25, 50, 75, 95];
+        let mut total = 0f32;
+        let mut n = 0;
+        for (k, rig) in self.dev.iter().enumerate() {
+            let rows: Vec<_> = (0..4)
+                .map(|i| {
+                    let frame = (i * 7919 + k * 104_729) % rig.offsets.len();
+                    self.row(rig, frame, &mut rng, false)
+                })
+                .collect::<Result<_, _>>()?;
+            let t = (0..rows.len())
+                .map(|i| levels[(i + k) % levels.len()])
+                .collect();
+            let batch = self.assemble(rows, t, &mut rng)?;
+            total += self.loss(&batch)?.to_scalar::<f32>()?;
+            n += 1;
+        }
+        Ok(Some(total / n as f32))
+    }
+
+    /// Runs until `optim.total` steps or until `budget_s` wall seconds pass, logging,
+    /// evaluating and checkpointing on the way; always leaves a checkpoint behind.
+    pub fn run(&mut self, budget_s: f64) -> Result<(), TrainError> {
+        let start = Instant::now();
+        let wall0 = self.wall_s;
+        let mut window = Instant::now();
+        let mut window_steps = 0u64;
+        let mut smooth = None::<f32>;
+        while self.opt.step < self.cfg.optim.total {
+            if start.elapsed().as_secs_f64() > budget_s {
+                eprintln!("time budget of {budget_s:.0} s reached at step {}", self.opt.step);
+                break;
+            }
+            let (loss, gnorm, lr) = self.train_step()?;
+            window_steps += 1;
+            smooth = Some(smooth.map_or(loss, |s| 0.98 * s + 0.02 * loss));
+            self.wall_s = wall0 + start.elapsed().as_secs_f64();
+            let step = self.opt.step;
+            if step % self.cfg.log_every == 0 {
+                let rate = window_steps as f64 / window.elapsed().as_secs_f64().max(1e-9);
+                let total = self.cfg.optim.total;
+                let bar = progress_bar(step, total, 24);
+                eprintln!(
+                    "{bar} step {step}/{total} loss {:.4} (avg {:.4}) |g| {gnorm:.3} lr {lr:.2e} {rate:.2} steps/s",
+                    loss,
+                    smooth.unwrap_or(loss)
+                );
+                window = Instant::now();
+                window_steps = 0;
+            }
+            if step % self.cfg.eval_every == 0 {
+                if let Some(d) = self.dev_loss()? {
+                    eprintln!("eval step {step}: dev loss {d:.4}");
+                }
+            }
+            if step % self.cfg.checkpoint_every == 0 {
+                self.checkpoint()?;
+            }
+        }
+        self.checkpoint()
+    }
+
+    fn ckpt_dir(&self) -> PathBuf {
+        self.dir.join("checkpoint")
+    }
+
+    /// Writes weights, EMA, optimiser moments and state to `dir/checkpoint` (via a temporary
+    /// folder renamed into place, so a kill mid-write leaves the previous checkpoint intact).
+    pub fn checkpoint(&self) -> Result<(), TrainError> {
+        let dir = self.ckpt_dir();
+        let tmp = self.dir.join("checkpoint.tmp");
+        let err = |p: &Path, e: &dyn std::fmt::Display| TrainError::Checkpoint {
+            path: p.display().to_string(),
+            reason: e.to_string(),
+        };
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(|e| err(&tmp, &e))?;
+        self.varmap
+            .save(tmp.join("weights.safetensors"))
+            .map_err(|e| err(&tmp, &e))?;
+        candle_core::safetensors::save(&self.ema.tensors(), tmp.join("ema.safetensors"))?;
+        candle_core::safetensors::save(&self.opt.state(), tmp.join("optim.safetensors"))?;
+        let state = CheckpointState {
+            step: self.opt.step,
+            config: self.cfg.clone(),
+            meta: self.meta.clone(),
+            wall_s: self.wall_s,
+        };
+        let text = serde_json::to_string_pretty(&state).map_err(|e| err(&tmp, &e))?;
+        std::fs::write(tmp.join("state.json"), text).map_err(|e| err(&tmp, &e))?;
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&tmp, &dir).map_err(|e| err(&dir, &e))?;
+        Ok(())
+    }
+
+    /// Loads `dir/checkpoint` if present.
+    fn resume(&mut self) -> Result<(), TrainError> {
+        let dir = self.ckpt_dir();
+        let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else {
+            return Ok(());
+        };
+        let err = |e: &dyn std::fmt::Display| TrainError::Checkpoint {
+            path: dir.display().to_string(),
+            reason: e.to_string(),
+        };
+        let state: CheckpointState = serde_json::from_str(&text).map_err(|e| err(&e))?;
+        if state.config.model != self.cfg.model {
+            return Err(err(&"checkpoint architecture differs from the requested one"));
+        }
+        self.varmap
+            .load(dir.join("weights.safetensors"))
+            .map_err(|e| err(&e))?;
+        let ema: HashMap<String, Tensor> =
+            candle_core::safetensors::load(dir.join("ema.safetensors"), &self.device)?;
+        self.ema.restore(&ema);
+        let opt: HashMap<String, Tensor> =
+            candle_core::safetensors::load(dir.join("optim.safetensors"), &self.device)?;
+        self.opt.restore(&opt, state.step)?;
+        self.meta = state.meta;
+        self.wall_s = state.wall_s;
+        eprintln!("resumed from {} at step {}", dir.display(), state.step);
+        Ok(())
+    }
+
+    /// Writes the EMA weights with their card to `out` (the shippable model).
+    pub fn export(&self, out: &Path, notes: &str) -> Result<(), TrainError> {
+        let mut meta = self.meta.clone();
+        meta.train_steps = self.opt.step;
+        meta.notes = notes.to_string();
+        weights::save_tensors(&self.ema.tensors(), &self.cfg.model, &meta, out)?;
+        Ok(())
+    }
+
+    /// The variables that receive gradients, by name (for tests).
+    pub fn vars(&self) -> Vec<(String, Var)> {
+        named_vars(&self.varmap)
+    }
+}
+
+/// The VarMap's variables with their names, sorted.
+fn named_vars(varmap: &VarMap) -> Vec<(String, Var)> {
+    let data = varmap.data().lock().map(|d| d.clone()).unwrap_or_default();
+    let mut v: Vec<(String, Var)> = data.into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// The random state of step `step` of a run seeded with `seed`.
+fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(step);
+    rng
+}
+
+/// A text progress bar `[#####.....]`.
+fn progress_bar(done: u64, total: u64, width: usize) -> String {
+    let filled = ((done as f64 / total.max(1) as f64) * width as f64).round() as usize;
+    let filled = filled.min(width);
+    format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
+}
