@@ -1,7 +1,7 @@
 //! Tests of the evaluation metrics on synthetic vector sets with known answers: the
 //! eigensolver, FSD, improved precision/recall, O_NN, pose errors and the table.
 
-use models::eval::linalg::{matmul, psd_sqrt, sym_eigen, transpose};
+use models::eval::linalg::{matmul, psd_sqrt, sym_eigen, sym_eigenvalues, transpose};
 use models::eval::{
     EvalError, EvalRow, RigScores, bone_length_error, edit_error, fsd, geometric_mean,
     markdown_table, mpjpe, o_nn, precision_recall,
@@ -76,6 +76,28 @@ fn eigen_reconstructs_random_spd_matrix() {
             let av: f64 = (0..n).map(|c| a[r * n + c] * v[c]).sum();
             assert!((av - lambda * v[r]).abs() < 1e-9 * scale, "n={n} row {r}");
         }
+    }
+}
+
+#[test]
+fn eigenvalues_alone_match_the_full_decomposition() {
+    for &n in &[1usize, 3, 40, 153] {
+        // Indefinite symmetric: an SPD matrix shifted by its mean diagonal.
+        let mut a = random_spd(n, 100 + n as u64);
+        let shift = (0..n).map(|i| a[i * n + i]).sum::<f64>() / n as f64;
+        for i in 0..n {
+            a[i * n + i] -= shift;
+        }
+        let full = sym_eigen(&a, n).unwrap().values;
+        let only = sym_eigenvalues(&a, n).unwrap();
+        let scale = full.iter().fold(1.0f64, |m, x| m.max(x.abs()));
+        assert!(max_abs_diff(&full, &only) < 1e-11 * scale, "n={n}");
+        // The trace is the sum of the eigenvalues.
+        let trace: f64 = (0..n).map(|i| a[i * n + i]).sum();
+        assert!(
+            (only.iter().sum::<f64>() - trace).abs() < 1e-9 * scale,
+            "n={n}"
+        );
     }
 }
 

@@ -1,6 +1,6 @@
 //! Fréchet distance between Gaussians fitted to two vector sets (FSD, DESIGN.md §6).
 
-use super::linalg::{matmul, mean_cov, psd_sqrt, sym_eigen};
+use super::linalg::{matmul, mean_cov, psd_sqrt, sym_eigenvalues};
 use super::{EvalError, MAX_FSD_SET, check};
 
 /// Fréchet (2-Wasserstein) distance between the Gaussians fitted to `generated` and `gt`:
@@ -39,8 +39,7 @@ pub fn fsd(generated: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<f64, EvalError> {
     let root1 = psd_sqrt(&s1, dim)?;
     let mut middle = matmul(&matmul(&root1, &s2, dim)?, &root1, dim)?;
     symmetrise(&mut middle, dim);
-    let cross: f64 = sym_eigen(&middle, dim)?
-        .values
+    let cross: f64 = sym_eigenvalues(&middle, dim)?
         .iter()
         .map(|l| l.max(0.0).sqrt())
         .sum();

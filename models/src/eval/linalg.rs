@@ -6,8 +6,8 @@
 //!
 //! The eigensolver is Householder tridiagonalisation followed by the implicit QL algorithm
 //! (EISPACK `tred2`/`tql2`, as in the public-domain JAMA library). It costs about 9n³ flops
-//! with eigenvectors, several times less than cyclic Jacobi at the sizes used here
-//! (n ≤ 153), and is just as accurate for symmetric input.
+//! with eigenvectors and 4n³/3 without, several times less than cyclic Jacobi, and is just as
+//! accurate for symmetric input.
 
 use super::EvalError;
 
@@ -75,14 +75,7 @@ fn check_square(what: &'static str, a: &[f64], n: usize) -> Result<(), EvalError
 /// Errors if `a` is not `n·n` finite values, or (for pathological input only) if the QL
 /// iteration fails to converge in 64 sweeps per eigenvalue.
 pub fn sym_eigen(a: &[f64], n: usize) -> Result<SymEigen, EvalError> {
-    check_square("matrix", a, n)?;
-    // tred2 and tql2 work column by column on V, so they run on Vᵀ, whose columns are
-    // contiguous rows. Vᵀ starts as Aᵀ: the transpose of the lower triangle read below.
-    let mut vt = transpose(a, n);
-    let mut d = vec![0.0; n];
-    let mut e = vec![0.0; n];
-    tred2(n, &mut vt, &mut d, &mut e);
-    tql2(n, &mut vt, &mut d, &mut e)?;
+    let (d, vt) = decompose(a, n, true)?;
     // Sort ascending, carrying the eigenvector rows along.
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&i, &j| d[i].total_cmp(&d[j]));
@@ -94,11 +87,36 @@ pub fn sym_eigen(a: &[f64], n: usize) -> Result<SymEigen, EvalError> {
     Ok(SymEigen { n, values, vectors })
 }
 
+/// The eigenvalues of the symmetric `n×n` matrix `a`, ascending: [`sym_eigen`] without the
+/// eigenvectors, at about a seventh of the cost.
+///
+/// Errors as [`sym_eigen`].
+pub fn sym_eigenvalues(a: &[f64], n: usize) -> Result<Vec<f64>, EvalError> {
+    let (mut d, _) = decompose(a, n, false)?;
+    d.sort_by(f64::total_cmp);
+    Ok(d)
+}
+
+/// Runs tred2 and tql2 on `a`: the unsorted eigenvalues and, if `vectors`, the eigenvectors as
+/// rows of the returned matrix (otherwise its contents are meaningless).
+fn decompose(a: &[f64], n: usize, vectors: bool) -> Result<(Vec<f64>, Vec<f64>), EvalError> {
+    check_square("matrix", a, n)?;
+    // tred2 and tql2 work column by column on V, so they run on Vᵀ, whose columns are
+    // contiguous rows. Vᵀ starts as Aᵀ: the transpose of the lower triangle read below.
+    let mut vt = transpose(a, n);
+    let mut d = vec![0.0; n];
+    let mut e = vec![0.0; n];
+    tred2(n, &mut vt, &mut d, &mut e, vectors);
+    tql2(n, &mut vt, &mut d, &mut e, vectors)?;
+    Ok((d, vt))
+}
+
 /// Householder reduction of the symmetric matrix to tridiagonal form (EISPACK tred2). `v`
 /// holds the matrix V of the algorithm *transposed* (element V[r][c] at `c·n + r`, so that its
 /// column sweeps are contiguous). On return `d` is the diagonal, `e[1..]` the sub-diagonal, and
-/// `v` the accumulated orthogonal transform, still transposed.
-fn tred2(n: usize, v: &mut [f64], d: &mut [f64], e: &mut [f64]) {
+/// `v` the accumulated orthogonal transform, still transposed (only if `vectors`; without it
+/// the O(n³) accumulation is skipped).
+fn tred2(n: usize, v: &mut [f64], d: &mut [f64], e: &mut [f64], vectors: bool) {
     let at = |r: usize, c: usize| c * n + r;
     for j in 0..n {
         d[j] = v[at(n - 1, j)];
@@ -160,6 +178,14 @@ fn tred2(n: usize, v: &mut [f64], d: &mut [f64], e: &mut [f64]) {
         }
         d[i] = h;
     }
+    if !vectors {
+        // The reduced matrix's diagonal is left on V's diagonal.
+        for (j, dj) in d.iter_mut().enumerate() {
+            *dj = v[at(j, j)];
+        }
+        e[0] = 0.0;
+        return;
+    }
     // Accumulate the transformations.
     for i in 0..n - 1 {
         v[at(n - 1, i)] = v[at(i, i)];
@@ -192,8 +218,15 @@ fn tred2(n: usize, v: &mut [f64], d: &mut [f64], e: &mut [f64]) {
 }
 
 /// Implicit QL iterations on the tridiagonal matrix (`d`, `e`) (EISPACK tql2). `vt` holds the
-/// transform from [`tred2`] transposed, so that eigenvector i ends up in row i.
-fn tql2(n: usize, vt: &mut [f64], d: &mut [f64], e: &mut [f64]) -> Result<(), EvalError> {
+/// transform from [`tred2`] transposed, so that eigenvector i ends up in row i; it is only
+/// updated if `vectors`.
+fn tql2(
+    n: usize,
+    vt: &mut [f64],
+    d: &mut [f64],
+    e: &mut [f64],
+    vectors: bool,
+) -> Result<(), EvalError> {
     const MAX_ITER: usize = 64;
     for i in 1..n {
         e[i - 1] = e[i];
@@ -251,6 +284,9 @@ fn tql2(n: usize, vt: &mut [f64], d: &mut [f64], e: &mut [f64]) -> Result<(), Ev
                     c = p / r;
                     p = c * d[i] - s * g;
                     d[i + 1] = h + s * (c * g + s * d[i]);
+                    if !vectors {
+                        continue;
+                    }
                     // Accumulate: rotate eigenvector rows i and i+1.
                     let (lo, hi) = vt.split_at_mut((i + 1) * n);
                     let row_i = &mut lo[i * n..];

@@ -1,7 +1,7 @@
 //! Improved precision and recall (Kynkäänniemi et al. 2019, "Improved Precision and Recall
 //! Metric for Assessing Generative Models") on k-NN manifolds.
 
-use super::nn::{distances, kth_neighbour_radii, self_distances};
+use super::nn::{in_manifold, kth_neighbour_radii};
 use super::{EvalError, MAX_NN_SET, check};
 
 /// Largest neighbourhood size accepted.
@@ -18,7 +18,7 @@ pub const MAX_K: usize = 64;
 ///
 /// A point on a ball's boundary counts as inside, so two identical sets score (1, 1).
 /// Distances are Euclidean on the flattened normalised offsets; the measure is unchanged by a
-/// common scale (σ_P). Cost O((n_gen + n_gt)²·d).
+/// common scale (σ_P). Cost O((n_gen + n_gt)²·d) time, O(n) memory.
 ///
 /// Errors if `k` is 0 or above [`MAX_K`], if either set has `k` or fewer vectors (the k-th
 /// neighbour must exist) or more than [`MAX_NN_SET`], or on mismatched or non-finite vectors.
@@ -43,28 +43,18 @@ pub fn precision_recall(
             });
         }
     }
-    let gen_radii = kth_neighbour_radii(&self_distances(generated), generated.len(), k);
-    let gt_radii = kth_neighbour_radii(&self_distances(gt), gt.len(), k);
-    let cross = distances(generated, gt); // generated.len() × gt.len()
-    let n_gt = gt.len();
-    let inside_gt = (0..generated.len())
-        .filter(|&g| {
-            cross[g * n_gt..(g + 1) * n_gt]
-                .iter()
-                .zip(&gt_radii)
-                .any(|(d, r)| d <= r)
-        })
+    let gen_radii = kth_neighbour_radii(generated, k);
+    let gt_radii = kth_neighbour_radii(gt, k);
+    let inside_gt = generated
+        .iter()
+        .filter(|g| in_manifold(g, gt, &gt_radii))
         .count();
-    let inside_gen = (0..n_gt)
-        .filter(|&r| {
-            gen_radii
-                .iter()
-                .enumerate()
-                .any(|(g, radius)| cross[g * n_gt + r] <= *radius)
-        })
+    let inside_gen = gt
+        .iter()
+        .filter(|r| in_manifold(r, generated, &gen_radii))
         .count();
     Ok((
         inside_gt as f64 / generated.len() as f64,
-        inside_gen as f64 / n_gt as f64,
+        inside_gen as f64 / gt.len() as f64,
     ))
 }

@@ -1,6 +1,6 @@
 //! The ViPS supplement's over-fitting measure O_NN.
 
-use super::nn::{distances, kth_neighbour_radii, self_distances};
+use super::nn::{kth_neighbour_radii, nearest_distance};
 use super::{EvalError, MAX_NN_SET, check};
 
 /// O_NN = (mean over `gt` of the distance to the nearest *other* `gt` vector) ÷ (mean over
@@ -25,13 +25,8 @@ pub fn o_nn(generated: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<f64, EvalError> {
             got: gt.len(),
         });
     }
-    let intra = mean(&kth_neighbour_radii(&self_distances(gt), gt.len(), 1));
-    let n_gt = gt.len();
-    let cross = distances(generated, gt);
-    let nearest: Vec<f64> = cross
-        .chunks_exact(n_gt)
-        .map(|row| row.iter().copied().fold(f64::INFINITY, f64::min))
-        .collect();
+    let intra = mean(&kth_neighbour_radii(gt, 1));
+    let nearest: Vec<f64> = generated.iter().map(|g| nearest_distance(g, gt)).collect();
     let inter = mean(&nearest);
     match (intra > 0.0, inter > 0.0) {
         (_, true) => Ok(intra / inter),
