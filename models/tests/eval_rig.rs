@@ -4,7 +4,7 @@
 use glam::{DQuat, DVec3};
 use models::eval::{
     Baseline, EvalError, MAX_SCORE_SAMPLES, baseline_samples, bone_length_error, edit_error,
-    fabrik, score, subsample,
+    edit_targets, fabrik, score, score_baselines, subsample,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -349,4 +349,53 @@ fn score_ranks_the_split_floor_above_the_baselines() {
         score(&generated[..3], &reference, &rest, &parents, 12),
         Err(EvalError::TooFew { .. })
     ));
+}
+
+#[test]
+fn edit_targets_prefer_end_effectors() {
+    let (rest, parents) = humanoid();
+    let pose = gt_frames(1, 20).remove(0);
+    let leaves = [HEAD, R_HAND, L_FOOT, 10, L_FINGER];
+    let picked = edit_targets(&pose, &parents, 3, 4).unwrap();
+    assert_eq!(picked, edit_targets(&pose, &parents, 3, 4).unwrap());
+    assert_eq!(picked.len(), 3);
+    for (i, &(j, p)) in picked.iter().enumerate() {
+        assert!(leaves.contains(&j), "joint {j} is not an end effector");
+        assert_eq!(p, pose[j]);
+        assert!(
+            picked[..i].iter().all(|&(o, _)| o != j),
+            "repeated joint {j}"
+        );
+    }
+    // More handles than end effectors: every leaf, then inner non-root joints.
+    let picked = edit_targets(&pose, &parents, 7, 4).unwrap();
+    assert!(leaves.iter().all(|l| picked.iter().any(|&(j, _)| j == *l)));
+    assert!(picked.iter().all(|&(j, _)| j != ROOT));
+    assert!(matches!(
+        edit_targets(&pose, &parents, 12, 0),
+        Err(EvalError::BadParameter { what: "k", .. })
+    ));
+    assert!(matches!(
+        edit_targets(&pose, &parents, 0, 0),
+        Err(EvalError::BadParameter { what: "k", .. })
+    ));
+    assert!(matches!(
+        edit_targets(&rest[..3], &parents, 1, 0),
+        Err(EvalError::Length { .. })
+    ));
+}
+
+#[test]
+fn score_baselines_scores_all_four_in_order() {
+    let (rest, parents) = humanoid();
+    let gt = gt_frames(120, 21);
+    let all = score_baselines(&rest, &parents, &gt, 3).unwrap();
+    let kinds: Vec<Baseline> = all.iter().map(|(k, _)| *k).collect();
+    assert_eq!(kinds, Baseline::ALL);
+    let (generated, reference) =
+        baseline_samples(Baseline::GtSplit, &rest, &parents, &gt, 0, 3).unwrap();
+    assert_eq!(
+        all[3].1,
+        score(&generated, &reference, &rest, &parents, 3).unwrap()
+    );
 }

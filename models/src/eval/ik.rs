@@ -2,6 +2,9 @@
 //! that the model's ProjectEdit must beat (DESIGN.md §6, "edit quality").
 
 use glam::{DQuat, DVec3};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
 
 use super::EvalError;
 use super::check;
@@ -89,6 +92,55 @@ pub fn fabrik(
     }
     skel.place_inactive(&mut pos);
     Ok(pos.iter().map(|p| p.as_vec3().to_array()).collect())
+}
+
+/// Picks `k` distinct handle joints for an edit test and returns them with their positions in
+/// `pose` (the held-out ground-truth pose), as targets for [`fabrik`] or ProjectEdit.
+///
+/// End effectors (nodes without children) come first, in a seeded random order, since those
+/// are what users drag; if the rig has fewer than `k` of them, other non-root nodes (also
+/// shuffled) fill up. Roots are never picked: both solvers keep them fixed.
+///
+/// Errors if the skeleton or `pose` is invalid, `k` is 0, or the rig has fewer than `k`
+/// non-root nodes.
+pub fn edit_targets(
+    pose: &[[f32; 3]],
+    parents: &[Option<usize>],
+    k: usize,
+    seed: u64,
+) -> Result<Vec<(usize, [f32; 3])>, EvalError> {
+    check::skeleton(pose, parents)?;
+    let mut has_child = vec![false; parents.len()];
+    for p in parents.iter().flatten() {
+        has_child[*p] = true;
+    }
+    let non_root = |i: &usize| parents[*i].is_some();
+    let mut leaves: Vec<usize> = (0..parents.len())
+        .filter(non_root)
+        .filter(|&i| !has_child[i])
+        .collect();
+    let mut inner: Vec<usize> = (0..parents.len())
+        .filter(non_root)
+        .filter(|&i| has_child[i])
+        .collect();
+    if k == 0 || k > leaves.len() + inner.len() {
+        return Err(EvalError::BadParameter {
+            what: "k",
+            problem: format!(
+                "{k} handles requested; the rig has {} non-root nodes",
+                leaves.len() + inner.len()
+            ),
+        });
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    leaves.shuffle(&mut rng);
+    inner.shuffle(&mut rng);
+    Ok(leaves
+        .into_iter()
+        .chain(inner)
+        .take(k)
+        .map(|j| (j, pose[j]))
+        .collect())
 }
 
 /// The node skeleton in f64 with the per-solve bookkeeping FABRIK needs.

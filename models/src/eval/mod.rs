@@ -31,14 +31,14 @@ pub mod pose_error;
 pub mod score;
 pub mod table;
 
-pub use baselines::{Baseline, baseline_samples};
+pub use baselines::{Baseline, SamplesAndReference, baseline_samples};
 pub use check::flatten_offsets;
 pub use fsd::fsd;
-pub use ik::fabrik;
+pub use ik::{edit_targets, fabrik};
 pub use manifold::precision_recall;
 pub use onn::o_nn;
 pub use pose_error::{bone_length_error, edit_error, mpjpe};
-pub use score::{MAX_SCORE_SAMPLES, PR_K, RigScores, score, subsample};
+pub use score::{MAX_SCORE_SAMPLES, PR_K, RigScores, score, score_baselines, subsample};
 pub use table::{EvalRow, geometric_mean, markdown_table};
 
 /// Largest vector dimension the distribution metrics accept (512 nodes · 3). The covariance

@@ -6,7 +6,10 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{EvalError, bone_length_error, check, flatten_offsets, fsd, o_nn, precision_recall};
+use super::{
+    Baseline, EvalError, baseline_samples, bone_length_error, check, flatten_offsets, fsd, o_nn,
+    precision_recall,
+};
 
 /// Poses per set that [`score`] compares (DESIGN.md §6: 200 samples against the rig's held-out
 /// ground-truth frames; the ViPS supplement's O_NN uses 200 per set too).
@@ -85,4 +88,26 @@ pub fn score(
         o_nn: o_nn(&gen_sub, &ref_sub)?,
         bone_err: bone_length_error(generated, rest, parents)?,
     })
+}
+
+/// Scores every baseline of [`Baseline::ALL`] on one rig against its held-out ground truth
+/// `gt`: each non-split baseline draws [`MAX_SCORE_SAMPLES`] poses and is scored against `gt`;
+/// `gt-split` scores half of `gt` against the other half. Seeded by `seed` throughout.
+///
+/// Errors as [`baseline_samples`] and [`score`] (`gt` needs at least 2·([`PR_K`] + 1) frames
+/// for the split).
+pub fn score_baselines(
+    rest: &[[f32; 3]],
+    parents: &[Option<usize>],
+    gt: &[Vec<[f32; 3]>],
+    seed: u64,
+) -> Result<Vec<(Baseline, RigScores)>, EvalError> {
+    Baseline::ALL
+        .iter()
+        .map(|&kind| {
+            let (generated, reference) =
+                baseline_samples(kind, rest, parents, gt, MAX_SCORE_SAMPLES, seed)?;
+            Ok((kind, score(&generated, &reference, rest, parents, seed)?))
+        })
+        .collect()
 }
