@@ -228,18 +228,31 @@ fn baselines_are_deterministic_per_seed() {
     }
 }
 
+/// A pose set.
+type Poses = Vec<Vec<[f32; 3]>>;
+
+/// Draws `n` poses of baseline `kind` against fresh ground truth; checks the count and that
+/// the reference is the ground truth itself. Returns (poses, gt, rest).
+fn sample_against_gt(
+    kind: Baseline,
+    n: usize,
+    gt_seed: u64,
+    seed: u64,
+) -> (Poses, Poses, Vec<[f32; 3]>) {
+    let (rest, parents) = humanoid();
+    let gt = gt_frames(300, gt_seed);
+    let (poses, reference) = baseline_samples(kind, &rest, &parents, &gt, n, seed).unwrap();
+    assert_eq!(poses.len(), n, "{kind:?}");
+    assert_eq!(reference, gt, "{kind:?}");
+    (poses, gt, rest)
+}
+
 #[test]
 fn rest_and_gaussian_baselines() {
-    let (rest, parents) = humanoid();
-    let gt = gt_frames(300, 2);
-    let (copies, reference) = baseline_samples(Baseline::Rest, &rest, &parents, &gt, 5, 0).unwrap();
+    let (copies, _, rest) = sample_against_gt(Baseline::Rest, 5, 2, 0);
     assert_eq!(copies, vec![rest.clone(); 5]);
-    assert_eq!(reference, gt);
 
-    let (noisy, reference) =
-        baseline_samples(Baseline::Gaussian, &rest, &parents, &gt, 2000, 3).unwrap();
-    assert_eq!(noisy.len(), 2000);
-    assert_eq!(reference, gt);
+    let (noisy, gt, rest) = sample_against_gt(Baseline::Gaussian, 2000, 2, 3);
     let (_, gt_rms) = offset_stats(&gt, &rest);
     let (_, noise_rms) = offset_stats(&noisy, &rest);
     assert!(
@@ -250,12 +263,7 @@ fn rest_and_gaussian_baselines() {
 
 #[test]
 fn random_rotations_match_the_mean_offset_and_keep_roots() {
-    let (rest, parents) = humanoid();
-    let gt = gt_frames(300, 4);
-    let (poses, reference) =
-        baseline_samples(Baseline::RandomRotations, &rest, &parents, &gt, 500, 5).unwrap();
-    assert_eq!(poses.len(), 500);
-    assert_eq!(reference, gt);
+    let (poses, gt, rest) = sample_against_gt(Baseline::RandomRotations, 500, 4, 5);
     let (gt_mean, _) = offset_stats(&gt, &rest);
     let (mean, _) = offset_stats(&poses, &rest);
     assert!((mean / gt_mean - 1.0).abs() < 1e-4, "{mean} vs {gt_mean}");

@@ -25,14 +25,7 @@ pub(crate) fn vectors(
         });
     }
     for (index, v) in set.iter().enumerate() {
-        if v.len() != dim {
-            return Err(EvalError::Length {
-                what,
-                index,
-                expected: dim,
-                got: v.len(),
-            });
-        }
+        length(what, index, dim, v.len())?;
         if v.iter().any(|x| !x.is_finite()) {
             return Err(EvalError::NonFinite { what, index });
         }
@@ -50,14 +43,7 @@ pub(crate) fn vector_pair(
 ) -> Result<usize, EvalError> {
     let da = vectors(a_what, a, max_len)?;
     let db = vectors(b_what, b, max_len)?;
-    if da != db {
-        return Err(EvalError::Length {
-            what: b_what,
-            index: 0,
-            expected: da,
-            got: db,
-        });
-    }
+    length(b_what, 0, da, db)?;
     Ok(da)
 }
 
@@ -88,14 +74,7 @@ pub(crate) fn rest_points(rest: &[[f32; 3]]) -> Result<(), EvalError> {
 /// index smaller than its child's.
 pub(crate) fn skeleton(rest: &[[f32; 3]], parents: &[Option<usize>]) -> Result<(), EvalError> {
     rest_points(rest)?;
-    if parents.len() != rest.len() {
-        return Err(EvalError::Length {
-            what: "parents",
-            index: 0,
-            expected: rest.len(),
-            got: parents.len(),
-        });
-    }
+    length("parents", 0, rest.len(), parents.len())?;
     for (index, parent) in parents.iter().enumerate() {
         if let Some(parent) = *parent
             && parent >= index
@@ -113,14 +92,7 @@ pub(crate) fn pose(
     pose: &[[f32; 3]],
     nodes: usize,
 ) -> Result<(), EvalError> {
-    if pose.len() != nodes {
-        return Err(EvalError::Length {
-            what,
-            index,
-            expected: nodes,
-            got: pose.len(),
-        });
-    }
+    length(what, index, nodes, pose.len())?;
     if pose.iter().flatten().any(|x| !x.is_finite()) {
         return Err(EvalError::NonFinite { what, index });
     }
@@ -172,4 +144,23 @@ pub(crate) fn dist3(a: &[f32; 3], b: &[f32; 3]) -> f64 {
     let dy = f64::from(a[1]) - f64::from(b[1]);
     let dz = f64::from(a[2]) - f64::from(b[2]);
     (dx * dx + dy * dy + dz * dz).sqrt()
+}
+
+/// Checks that item `index` of argument `what` has length `expected`.
+pub(crate) fn length(
+    what: &'static str,
+    index: usize,
+    expected: usize,
+    got: usize,
+) -> Result<(), EvalError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(EvalError::Length {
+            what,
+            index,
+            expected,
+            got,
+        })
+    }
 }

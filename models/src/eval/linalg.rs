@@ -9,7 +9,7 @@
 //! with eigenvectors and 4n³/3 without, several times less than cyclic Jacobi, and is just as
 //! accurate for symmetric input.
 
-use super::EvalError;
+use super::{EvalError, check};
 
 /// Eigen-decomposition of a symmetric matrix `A = Σ λᵢ vᵢ vᵢᵀ`.
 #[derive(Clone, Debug)]
@@ -55,14 +55,7 @@ fn check_square(what: &'static str, a: &[f64], n: usize) -> Result<(), EvalError
         what,
         problem: format!("dimension {n} is too large"),
     })?;
-    if a.len() != want {
-        return Err(EvalError::Length {
-            what,
-            index: 0,
-            expected: want,
-            got: a.len(),
-        });
-    }
+    check::length(what, 0, want, a.len())?;
     if let Some(index) = a.iter().position(|x| !x.is_finite()) {
         return Err(EvalError::NonFinite { what, index });
     }

@@ -55,14 +55,7 @@ fn paired_sets(a: &[Vec<[f32; 3]>], b: &[Vec<[f32; 3]>]) -> Result<usize, EvalEr
             problem: format!("node count {nodes} is outside 1..={MAX_NODES}"),
         });
     }
-    if b.len() != a.len() {
-        return Err(EvalError::Length {
-            what: "b",
-            index: 0,
-            expected: a.len(),
-            got: b.len(),
-        });
-    }
+    check::length("b", 0, a.len(), b.len())?;
     check::poses("a", a, nodes)?;
     check::poses("b", b, nodes)?;
     Ok(nodes)

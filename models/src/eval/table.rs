@@ -112,13 +112,37 @@ fn write_header(out: &mut String, headers: &[&str]) {
     let _ = writeln!(out, "|{}", "---|".repeat(headers.len()));
 }
 
+/// The score columns both tables share.
+const SCORE_HEADERS: [&str; 6] = [
+    "FSD",
+    "FSD ratio",
+    "precision",
+    "recall",
+    "O_NN",
+    "bone err %",
+];
+
+/// The cells under [`SCORE_HEADERS`].
+fn score_cells(s: &RigScores, ratio: Option<f64>) -> [String; 6] {
+    [
+        num(s.fsd),
+        opt_num(ratio),
+        format!("{:.3}", s.precision),
+        format!("{:.3}", s.recall),
+        num(s.o_nn),
+        format!("{:.2}", 100.0 * s.bone_err),
+    ]
+}
+
 /// Renders the evaluation as markdown: a per-rig table (rows grouped by rig in order of first
 /// appearance, methods in input order) and a table with one mean row per method.
 ///
 /// Columns: FSD; the FSD ratio (FSD ÷ min(gaussian FSD, random-rotations FSD) on the same rig,
 /// "—" where neither baseline row exists); precision; recall; O_NN; bone-length error in
-/// percent; then every extra column. In the mean table the FSD ratio is the *geometric* mean
-/// over the rigs that have one (the quality target), everything else the arithmetic mean.
+/// percent; then every extra column. The mean table has one row per method (in order of first
+/// appearance) with its rig count; its FSD ratio is the *geometric* mean over the rigs that
+/// have one (the quality target), every other column the arithmetic mean over the method's
+/// rows (extras: over the rows that carry them).
 pub fn markdown_table(rows: &[EvalRow]) -> String {
     let extras = unique_in_order(
         rows.iter()
@@ -126,66 +150,42 @@ pub fn markdown_table(rows: &[EvalRow]) -> String {
     );
     let mut out = String::new();
 
-    let mut headers = vec![
-        "rig",
-        "family",
-        "method",
-        "FSD",
-        "FSD ratio",
-        "precision",
-        "recall",
-        "O_NN",
-        "bone err %",
-    ];
+    let mut headers = vec!["rig", "family", "method"];
+    headers.extend(SCORE_HEADERS);
     headers.extend(extras.iter().copied());
     write_header(&mut out, &headers);
     for rig in unique_in_order(rows.iter().map(|r| r.rig.as_str())) {
         for row in rows.iter().filter(|r| r.rig == rig) {
-            let s = &row.scores;
-            let mut cells = vec![
-                cell(&row.rig),
-                cell(&row.family),
-                cell(&row.method),
-                num(s.fsd),
-                opt_num(fsd_ratio(row, rows)),
-                format!("{:.3}", s.precision),
-                format!("{:.3}", s.recall),
-                num(s.o_nn),
-                format!("{:.2}", 100.0 * s.bone_err),
-            ];
+            let mut cells = vec![cell(&row.rig), cell(&row.family), cell(&row.method)];
+            cells.extend(score_cells(&row.scores, fsd_ratio(row, rows)));
             cells.extend(extras.iter().map(|name| opt_num(extra_of(row, name))));
             write_row(&mut out, &cells);
         }
     }
 
-    out.push('\n');
-    let mut headers = vec![
-        "method",
-        "rigs",
-        "mean FSD",
-        "FSD ratio (geo-mean)",
-        "precision",
-        "recall",
-        "O_NN",
-        "bone err %",
-    ];
+    out.push_str(
+        "\nMean over rigs, per method (FSD ratio: geometric mean; other columns: arithmetic \
+         mean):\n\n",
+    );
+    let mut headers = vec!["method", "rigs"];
+    headers.extend(SCORE_HEADERS);
     headers.extend(extras.iter().copied());
     write_header(&mut out, &headers);
     for method in unique_in_order(rows.iter().map(|r| r.method.as_str())) {
         let mine: Vec<&EvalRow> = rows.iter().filter(|r| r.method == method).collect();
-        let col =
-            |f: fn(&RigScores) -> f64| mean(&mine.iter().map(|r| f(&r.scores)).collect::<Vec<_>>());
+        let col = |f: fn(&RigScores) -> f64| {
+            mine.iter().map(|r| f(&r.scores)).sum::<f64>() / mine.len() as f64
+        };
+        let means = RigScores {
+            fsd: col(|s| s.fsd),
+            precision: col(|s| s.precision),
+            recall: col(|s| s.recall),
+            o_nn: col(|s| s.o_nn),
+            bone_err: col(|s| s.bone_err),
+        };
         let ratios: Vec<f64> = mine.iter().filter_map(|r| fsd_ratio(r, rows)).collect();
-        let mut cells = vec![
-            cell(method),
-            mine.len().to_string(),
-            opt_num(col(|s| s.fsd)),
-            opt_num(geometric_mean(&ratios).ok()),
-            col(|s| s.precision).map_or("—".into(), |x| format!("{x:.3}")),
-            col(|s| s.recall).map_or("—".into(), |x| format!("{x:.3}")),
-            opt_num(col(|s| s.o_nn)),
-            col(|s| s.bone_err).map_or("—".into(), |x| format!("{:.2}", 100.0 * x)),
-        ];
+        let mut cells = vec![cell(method), mine.len().to_string()];
+        cells.extend(score_cells(&means, geometric_mean(&ratios).ok()));
         cells.extend(extras.iter().map(|name| {
             let vals: Vec<f64> = mine.iter().filter_map(|r| extra_of(r, name)).collect();
             opt_num(mean(&vals))
