@@ -1,0 +1,326 @@
+//! The container layer: GLB chunks or plain JSON, and the buffers' bytes.
+//!
+//! Buffers come only from the GLB BIN chunk or from base64 `data:` URIs. Any other URI is
+//! refused: the importer serves uploads and must never read a path or URL an asset names.
+
+use std::borrow::Cow;
+
+use base64::Engine as _;
+
+use super::error::ImportError;
+use super::json::Root;
+
+const GLB_MAGIC: &[u8; 4] = b"glTF";
+const CHUNK_JSON: u32 = 0x4E4F_534A;
+const CHUNK_BIN: u32 = 0x004E_4942;
+
+/// The parsed document with every buffer resolved to bytes.
+pub(crate) struct Document<'a> {
+    pub root: Root,
+    /// Buffer `i`'s bytes, exactly `byteLength` long.
+    pub buffers: Vec<Cow<'a, [u8]>>,
+    /// Whether the input was a GLB container.
+    pub is_glb: bool,
+    /// Accessor components that may still be decoded (see [`super::accessor::TOTAL_COMPONENTS`]).
+    pub decode_budget: std::cell::Cell<u64>,
+}
+
+/// Parses GLB or glTF JSON bytes and resolves the buffers.
+pub(crate) fn parse(bytes: &[u8]) -> Result<Document<'_>, ImportError> {
+    let (json, bin, is_glb) = if bytes.starts_with(GLB_MAGIC) {
+        let (json, bin) = split_glb(bytes)?;
+        (json, bin, true)
+    } else if starts_json_object(bytes) {
+        (bytes, None, false)
+    } else {
+        return Err(ImportError::NotGltf);
+    };
+    let root: Root = serde_json::from_slice(json).map_err(|e| ImportError::Json(e.to_string()))?;
+    for ext in &root.extensions_required {
+        if !SUPPORTED_REQUIRED.contains(&ext.as_str()) {
+            return Err(ImportError::UnsupportedExtension(ext.clone()));
+        }
+    }
+    for (index, image) in root.images.iter().enumerate() {
+        if let Some(uri) = &image.uri
+            && !uri.starts_with("data:")
+        {
+            return Err(ImportError::ExternalUri {
+                what: "image",
+                index,
+                uri: shorten(uri),
+            });
+        }
+    }
+    let buffers = root
+        .buffers
+        .iter()
+        .enumerate()
+        .map(|(i, b)| resolve_buffer(i, b, bin))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Document {
+        root,
+        buffers,
+        is_glb,
+        decode_budget: std::cell::Cell::new(super::accessor::TOTAL_COMPONENTS),
+    })
+}
+
+/// Required extensions the importer handles. Draco is decoded in [`super::draco`].
+const SUPPORTED_REQUIRED: &[&str] = &["KHR_draco_mesh_compression"];
+
+fn starts_json_object(bytes: &[u8]) -> bool {
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    bytes
+        .iter()
+        .find(|b| !b.is_ascii_whitespace())
+        .is_some_and(|&b| b == b'{')
+}
+
+fn read_u32(bytes: &[u8], at: usize) -> Option<u32> {
+    let b = bytes.get(at..at.checked_add(4)?)?;
+    Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+/// Splits a GLB into its JSON chunk and optional BIN chunk, checking every length.
+fn split_glb(bytes: &[u8]) -> Result<(&[u8], Option<&[u8]>), ImportError> {
+    let glb = |m: String| ImportError::Glb(m);
+    if bytes.len() < 12 {
+        return Err(glb(format!(
+            "truncated: {} bytes, the header alone needs 12",
+            bytes.len()
+        )));
+    }
+    let version = read_u32(bytes, 4).unwrap_or(0);
+    if version != 2 {
+        return Err(glb(format!("version {version}, only version 2 is supported")));
+    }
+    let declared = read_u32(bytes, 8).unwrap_or(0) as usize;
+    if declared > bytes.len() {
+        return Err(glb(format!(
+            "truncated: the header declares {declared} bytes but only {} are present",
+            bytes.len()
+        )));
+    }
+    if declared < 20 {
+        return Err(glb(format!(
+            "the header declares a total length of {declared} bytes, too short for a JSON chunk"
+        )));
+    }
+    let data = &bytes[..declared];
+    let mut at = 12usize;
+    let mut json = None;
+    let mut bin = None;
+    let mut chunk = 0usize;
+    while at < data.len() {
+        let (Some(len), Some(kind)) = (read_u32(data, at), read_u32(data, at + 4)) else {
+            return Err(glb(format!(
+                "chunk {chunk} header at byte {at} is cut off by the end of the file"
+            )));
+        };
+        let start = at + 8;
+        let end = start
+            .checked_add(len as usize)
+            .filter(|&e| e <= data.len())
+            .ok_or_else(|| {
+                glb(format!(
+                    "chunk {chunk} declares {len} bytes at byte {start}, past the end of the file ({} bytes)",
+                    data.len()
+                ))
+            })?;
+        let body = &data[start..end];
+        match (chunk, kind) {
+            (0, CHUNK_JSON) => json = Some(body),
+            (0, other) => {
+                return Err(glb(format!(
+                    "the first chunk must be JSON, found type 0x{other:08X}"
+                )));
+            }
+            (1, CHUNK_BIN) => bin = Some(body),
+            // Later chunks of unknown type are to be ignored (spec §4.4.3.1).
+            _ => {}
+        }
+        // Chunks are 4-byte aligned; tolerate writers that forgot the final padding.
+        at = end.saturating_add(3) & !3;
+        chunk += 1;
+    }
+    let json = json.ok_or_else(|| glb("no JSON chunk".to_string()))?;
+    Ok((json, bin))
+}
+
+fn shorten(uri: &str) -> String {
+    match uri.char_indices().nth(80) {
+        Some((i, _)) => format!("{}…", &uri[..i]),
+        None => uri.to_string(),
+    }
+}
+
+/// The bytes of buffer `index`: the BIN chunk when it has no URI, or its decoded data: URI.
+fn resolve_buffer<'a>(
+    index: usize,
+    buffer: &super::json::Buffer,
+    bin: Option<&'a [u8]>,
+) -> Result<Cow<'a, [u8]>, ImportError> {
+    let want = usize::try_from(buffer.byte_length).unwrap_or(usize::MAX);
+    let data: Cow<'a, [u8]> = match &buffer.uri {
+        None => match (index, bin) {
+            (0, Some(bin)) => Cow::Borrowed(bin),
+            (0, None) => {
+                return Err(ImportError::Buffer {
+                    buffer: index,
+                    reason: "has no URI and the file has no GLB BIN chunk".into(),
+                });
+            }
+            _ => {
+                return Err(ImportError::Buffer {
+                    buffer: index,
+                    reason: "has no URI; only buffer 0 may use the GLB BIN chunk".into(),
+                });
+            }
+        },
+        Some(uri) => Cow::Owned(decode_data_uri(index, uri)?),
+    };
+    if data.len() < want {
+        return Err(ImportError::Buffer {
+            buffer: index,
+            reason: format!(
+                "byteLength is {want} but only {} bytes are present",
+                data.len()
+            ),
+        });
+    }
+    // The BIN chunk may carry up to 3 bytes of padding past byteLength.
+    Ok(match data {
+        Cow::Borrowed(b) => Cow::Borrowed(&b[..want]),
+        Cow::Owned(mut v) => {
+            v.truncate(want);
+            Cow::Owned(v)
+        }
+    })
+}
+
+/// Decodes `data:[<mediatype>];base64,<payload>`; refuses every other URI.
+fn decode_data_uri(buffer: usize, uri: &str) -> Result<Vec<u8>, ImportError> {
+    let Some(rest) = uri.strip_prefix("data:") else {
+        return Err(ImportError::ExternalUri {
+            what: "buffer",
+            index: buffer,
+            uri: shorten(uri),
+        });
+    };
+    let bad = |reason: &str| ImportError::BadDataUri {
+        buffer,
+        reason: reason.to_string(),
+    };
+    let (header, payload) = rest.split_once(',').ok_or_else(|| bad("no ',' separator"))?;
+    if !header.ends_with(";base64") {
+        return Err(bad("only base64 data: URIs are supported"));
+    }
+    let engine = base64::engine::GeneralPurpose::new(
+        &base64::alphabet::STANDARD,
+        base64::engine::GeneralPurposeConfig::new()
+            .with_decode_padding_mode(base64::engine::DecodePaddingMode::Indifferent),
+    );
+    engine
+        .decode(payload.trim_end())
+        .map_err(|e| bad(&format!("invalid base64: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn glb(json: &[u8], bin: Option<&[u8]>) -> Vec<u8> {
+        let mut j = json.to_vec();
+        while j.len() % 4 != 0 {
+            j.push(b' ');
+        }
+        let mut out = Vec::new();
+        out.extend_from_slice(b"glTF");
+        out.extend_from_slice(&2u32.to_le_bytes());
+        out.extend_from_slice(&0u32.to_le_bytes());
+        out.extend_from_slice(&(j.len() as u32).to_le_bytes());
+        out.extend_from_slice(&CHUNK_JSON.to_le_bytes());
+        out.extend_from_slice(&j);
+        if let Some(b) = bin {
+            out.extend_from_slice(&(b.len() as u32).to_le_bytes());
+            out.extend_from_slice(&CHUNK_BIN.to_le_bytes());
+            out.extend_from_slice(b);
+        }
+        let n = out.len() as u32;
+        out[8..12].copy_from_slice(&n.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn glb_with_bin_chunk_resolves_buffer_zero() {
+        let bytes = glb(br#"{"buffers":[{"byteLength":4}]}"#, Some(&[1, 2, 3, 4]));
+        let doc = parse(&bytes).unwrap();
+        assert!(doc.is_glb);
+        assert_eq!(&*doc.buffers[0], &[1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn truncated_glb_is_refused() {
+        let bytes = glb(br#"{"buffers":[{"byteLength":4}]}"#, Some(&[1, 2, 3, 4]));
+        let err = parse(&bytes[..bytes.len() - 2]).err().unwrap();
+        assert!(matches!(err, ImportError::Glb(ref m) if m.contains("truncated")), "{err}");
+    }
+
+    #[test]
+    fn chunk_overrun_is_refused() {
+        let mut bytes = glb(br#"{"buffers":[{"byteLength":4}]}"#, Some(&[1, 2, 3, 4]));
+        let bin_len_at = bytes.len() - 12;
+        bytes[bin_len_at..bin_len_at + 4].copy_from_slice(&100u32.to_le_bytes());
+        let err = parse(&bytes).err().unwrap();
+        assert!(matches!(err, ImportError::Glb(ref m) if m.contains("chunk 1")), "{err}");
+    }
+
+    #[test]
+    fn bad_magic_and_short_header_are_refused() {
+        assert_eq!(parse(b"GLTF....").err(), Some(ImportError::NotGltf));
+        assert!(matches!(parse(b"glTF\x02\0\0\0"), Err(ImportError::Glb(_))));
+        let mut v1 = glb(b"{}", None);
+        v1[4] = 1;
+        assert!(matches!(parse(&v1), Err(ImportError::Glb(m)) if m.contains("version 1")));
+    }
+
+    #[test]
+    fn data_uri_is_decoded_and_external_uris_refused() {
+        let doc =
+            parse(br#"{"buffers":[{"byteLength":3,"uri":"data:application/octet-stream;base64,AQID"}]}"#)
+                .unwrap();
+        assert_eq!(&*doc.buffers[0], &[1, 2, 3]);
+        for uri in ["model.bin", "http://example.com/a.bin", "file:///etc/passwd", "../x.bin"] {
+            let json = format!(r#"{{"buffers":[{{"byteLength":3,"uri":"{uri}"}}]}}"#);
+            let err = parse(json.as_bytes()).err().unwrap();
+            assert!(matches!(err, ImportError::ExternalUri { what: "buffer", index: 0, .. }), "{err}");
+        }
+        let err = parse(br#"{"images":[{"uri":"tex.png"}]}"#).err().unwrap();
+        assert!(matches!(err, ImportError::ExternalUri { what: "image", .. }), "{err}");
+    }
+
+    #[test]
+    fn short_buffer_and_bad_base64_are_refused() {
+        let err = parse(br#"{"buffers":[{"byteLength":9,"uri":"data:;base64,AQID"}]}"#)
+            .err()
+            .unwrap();
+        assert!(matches!(err, ImportError::Buffer { buffer: 0, .. }), "{err}");
+        let err = parse(br#"{"buffers":[{"byteLength":1,"uri":"data:;base64,@@@"}]}"#)
+            .err()
+            .unwrap();
+        assert!(matches!(err, ImportError::BadDataUri { buffer: 0, .. }), "{err}");
+    }
+
+    #[test]
+    fn unsupported_required_extension_is_named() {
+        let err = parse(br#"{"extensionsRequired":["EXT_meshopt_compression"]}"#)
+            .err()
+            .unwrap();
+        assert_eq!(
+            err,
+            ImportError::UnsupportedExtension("EXT_meshopt_compression".into())
+        );
+        assert!(err.to_string().contains("EXT_meshopt_compression"));
+    }
+}
