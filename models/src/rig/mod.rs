@@ -2,6 +2,7 @@
 //! export and procedural test rigs.
 
 pub mod export;
+pub mod glb;
 pub mod import;
 pub mod kinematics;
 pub mod normalize;

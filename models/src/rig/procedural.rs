@@ -1,1 +1,836 @@
-//! (procedural: filled in by its owner.)
+//! Procedural test creatures: skeleton, capsule mesh, smooth skin weights and a looping clip,
+//! all made by project code so tests never need outside assets (DESIGN.md §8).
+//!
+//! Every creature faces +Z with +Y up, in metres. Proportions vary with the seed; the same
+//! (creature, seed) always gives the same rig, bit for bit. Each one exercises a part of the
+//! node-set logic:
+//! - quadruped: an unweighted IK control bone under the root, and non-joint "socket" nodes
+//!   between the chest and the front legs (a non-identity [`Joint::pre`]);
+//! - biped: an unweighted `Root` bone on the floor above the hips (so the hips are a root
+//!   *node* under a non-node joint), an unweighted knee pole, and an armature node with a −90° X
+//!   rotation and 0.01 scale above the skeleton (like many exporters write);
+//! - snake: a chain with an unweighted helper joint between two weighted ones;
+//! - centipede: 5·segments + 5 joints (50 for 9 segments, the benchmark size);
+//! - bird: wings and a flapping clip.
+//!
+//! Keyframes are local TRS per joint ([`ProceduralRig::keyframes`]); the rig's [`Clip`] holds
+//! their FK world positions.
+
+use std::f32::consts::{FRAC_PI_2, TAU};
+
+use glam::{Mat4, Quat, Vec3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::export::{ExportError, ExportOptions, export_glb};
+use super::kinematics::fk_unchecked;
+use super::types::{Clip, Influences, Joint, Mesh, Rig, Trs, swing};
+
+/// Keyframes in every procedural clip (one loop of the cycle).
+pub const KEYFRAMES: usize = 30;
+/// Keyframe rate of every procedural clip.
+pub const FPS: f32 = 30.0;
+/// Radial segments of each capsule.
+const SEGMENTS: usize = 8;
+/// Fewest and most body segments [`centipede`] accepts (40 to 60 joints).
+pub const CENTIPEDE_SEGMENTS: std::ops::RangeInclusive<usize> = 7..=11;
+
+/// The kinds of procedural creature.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Creature {
+    /// Four legs, spine, neck, head and tail; 27 joints (26 weighted).
+    Quadruped,
+    /// Two legs, two arms, spine and head; 24 joints (22 weighted).
+    Biped,
+    /// A chain of 14–19 joints with one unweighted helper inside.
+    Snake,
+    /// A many-legged crawler with 45–55 joints (see [`centipede`] for an exact count).
+    Centipede,
+    /// Two wings, two legs, neck and tail; 23 joints.
+    Bird,
+}
+
+impl Creature {
+    /// Every creature, in a fixed order.
+    pub const ALL: [Creature; 5] = [
+        Creature::Quadruped,
+        Creature::Biped,
+        Creature::Snake,
+        Creature::Centipede,
+        Creature::Bird,
+    ];
+
+    /// Lower-case name, used for file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Creature::Quadruped => "quadruped",
+            Creature::Biped => "biped",
+            Creature::Snake => "snake",
+            Creature::Centipede => "centipede",
+            Creature::Bird => "bird",
+        }
+    }
+
+    /// Name of the creature's animation clip.
+    pub fn clip_name(self) -> &'static str {
+        match self {
+            Creature::Quadruped | Creature::Biped => "walk",
+            Creature::Snake => "slither",
+            Creature::Centipede => "crawl",
+            Creature::Bird => "flap",
+        }
+    }
+
+    /// Parses a [`Creature::name`].
+    pub fn from_name(name: &str) -> Option<Creature> {
+        Creature::ALL.into_iter().find(|c| c.name() == name)
+    }
+}
+
+/// A procedural rig and its animation as local transforms.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ProceduralRig {
+    /// The rig, with mesh, skin weights and one clip (FK world positions of `keyframes`).
+    pub rig: Rig,
+    /// Per keyframe, the glTF-local TRS of every joint ([`Rig::joints`] order).
+    pub keyframes: Vec<Vec<Trs>>,
+}
+
+impl ProceduralRig {
+    /// The GLB of this rig with its clip ([`export_glb`] with its keyframes).
+    pub fn glb(&self) -> Result<Vec<u8>, ExportError> {
+        let clip_name = self
+            .rig
+            .clips
+            .first()
+            .map_or_else(|| "clip".to_string(), |c| c.name.clone());
+        export_glb(
+            &self.rig,
+            &self.keyframes,
+            &ExportOptions {
+                fps: FPS,
+                clip_name,
+            },
+        )
+    }
+}
+
+/// Builds a creature. Deterministic in `(kind, seed)`.
+pub fn build(kind: Creature, seed: u64) -> ProceduralRig {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt(kind));
+    match kind {
+        Creature::Quadruped => quadruped(&mut rng),
+        Creature::Biped => biped(&mut rng),
+        Creature::Snake => snake(&mut rng),
+        Creature::Centipede => {
+            let n = rng.random_range(8..=10);
+            centipede_with(&mut rng, n)
+        }
+        Creature::Bird => bird(&mut rng),
+    }
+}
+
+/// A centipede with exactly `segments` body segments (5·segments + 5 joints, all weighted),
+/// clamped to [`CENTIPEDE_SEGMENTS`]. `centipede(9, seed)` is the 50-joint benchmark rig.
+pub fn centipede(segments: usize, seed: u64) -> ProceduralRig {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt(Creature::Centipede));
+    let n = segments.clamp(*CENTIPEDE_SEGMENTS.start(), *CENTIPEDE_SEGMENTS.end());
+    // Draw the segment count the way `build` does, so both share proportions for a seed.
+    let _ = rng.random_range(8..=10);
+    centipede_with(&mut rng, n)
+}
+
+/// The GLB of a creature with its clip. Deterministic in `(kind, seed)`.
+pub fn glb(kind: Creature, seed: u64) -> Result<Vec<u8>, ExportError> {
+    build(kind, seed).glb()
+}
+
+fn salt(kind: Creature) -> u64 {
+    match kind {
+        Creature::Quadruped => 0x9e37_79b9_7f4a_7c15,
+        Creature::Biped => 0xbf58_476d_1ce4_e5b9,
+        Creature::Snake => 0x94d0_49bb_1331_11eb,
+        Creature::Centipede => 0x2545_f491_4f6c_dd1d,
+        Creature::Bird => 0xd6e8_feb8_6659_fd93,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The builder.
+
+/// What a joint does in the skin.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    /// Carries skin weight: a model node.
+    Deform,
+    /// Unweighted joint inside a chain: the geometry around it follows its weighted ancestor.
+    Helper,
+    /// Unweighted control bone (IK target, pole, root on the floor): no geometry.
+    Control,
+}
+
+struct Spec {
+    name: String,
+    parent: Option<usize>,
+    pos: Vec3,
+    kind: Kind,
+    radius: f32,
+    pre: Mat4,
+    twist: f32,
+}
+
+/// One oscillator on a joint: `offset + amp · sin(2π (freq · τ + phase))` radians about a
+/// rest-world axis, with τ ∈ [0, 1) over the clip.
+#[derive(Clone, Copy)]
+struct Osc {
+    axis: Vec3,
+    amp: f32,
+    phase: f32,
+    freq: f32,
+    offset: f32,
+}
+
+struct Builder<'r> {
+    rng: &'r mut ChaCha8Rng,
+    specs: Vec<Spec>,
+    osc: Vec<Vec<Osc>>,
+    /// World displacement of the root over the whole clip (forward travel).
+    travel: Vec3,
+    /// Vertical bob amplitude of the root and its frequency per clip.
+    bob: (f32, f32),
+}
+
+impl<'r> Builder<'r> {
+    fn new(rng: &'r mut ChaCha8Rng) -> Self {
+        Builder {
+            rng,
+            specs: Vec::new(),
+            osc: Vec::new(),
+            travel: Vec3::ZERO,
+            bob: (0.0, 2.0),
+        }
+    }
+
+    fn vary(&mut self, lo: f32, hi: f32) -> f32 {
+        self.rng.random_range(lo..hi)
+    }
+
+    fn add(&mut self, name: &str, parent: Option<usize>, pos: Vec3, kind: Kind, r: f32) -> usize {
+        // A random twist about the bone gives every joint a non-trivial rest rotation, as
+        // exported rigs have.
+        let twist = self.vary(-0.6, 0.6);
+        self.specs.push(Spec {
+            name: name.to_string(),
+            parent,
+            pos,
+            kind,
+            radius: r,
+            pre: Mat4::IDENTITY,
+            twist,
+        });
+        self.osc.push(Vec::new());
+        self.specs.len() - 1
+    }
+
+    fn bone(&mut self, name: &str, parent: usize, pos: Vec3, r: f32) -> usize {
+        self.add(name, Some(parent), pos, Kind::Deform, r)
+    }
+
+    fn pos(&self, j: usize) -> Vec3 {
+        self.specs[j].pos
+    }
+
+    fn osc(&mut self, j: usize, axis: Vec3, amp: f32, phase: f32, freq: f32, offset: f32) {
+        self.osc[j].push(Osc {
+            axis,
+            amp,
+            phase,
+            freq,
+            offset,
+        });
+    }
+
+    fn finish(self, name: &str, clip_name: &str) -> ProceduralRig {
+        let n = self.specs.len();
+        let mut joints: Vec<Joint> = Vec::with_capacity(n);
+        let mut rest_rot: Vec<Quat> = Vec::with_capacity(n);
+        for (j, s) in self.specs.iter().enumerate() {
+            let primary = self
+                .specs
+                .iter()
+                .skip(j + 1)
+                .find(|c| c.parent == Some(j) && c.kind != Kind::Control);
+            let inherited = s.parent.map_or(Quat::IDENTITY, |p| rest_rot[p]);
+            let aim = primary
+                .map(|c| c.pos - s.pos)
+                .filter(|d| d.length() > 1e-6)
+                .map_or(inherited, |d| swing(Vec3::Y, d));
+            let rot = (aim * Quat::from_rotation_y(s.twist)).normalize();
+            rest_rot.push(rot);
+            let frame = match s.parent {
+                Some(p) => joints[p].rest_world * s.pre,
+                None => s.pre,
+            };
+            // Joints carry the scale of the frame they hang in, so every local scale is 1.
+            let scale = frame.x_axis.truncate().length();
+            let rest_world = Mat4::from_scale_rotation_translation(Vec3::splat(scale), rot, s.pos);
+            let rest_local = Trs::from_matrix(&(frame.inverse() * rest_world));
+            joints.push(Joint {
+                node: j,
+                name: s.name.clone(),
+                parent: s.parent,
+                pre: s.pre,
+                rest_local,
+                rest_world,
+                is_node: s.kind == Kind::Deform,
+            });
+        }
+        let mesh = capsule_mesh(&self.specs);
+        let mut rig = Rig {
+            name: name.to_string(),
+            joints,
+            nodes: Vec::new(),
+            node_parents: Vec::new(),
+            mesh: Some(mesh),
+            clips: Vec::new(),
+            warnings: Vec::new(),
+            source_glb: None,
+        };
+        rig.rebuild_node_set();
+
+        let mut keyframes = Vec::with_capacity(KEYFRAMES);
+        let mut frames = Vec::with_capacity(KEYFRAMES);
+        for k in 0..KEYFRAMES {
+            let tau = k as f32 / KEYFRAMES as f32;
+            let mut locals: Vec<Trs> = rig.joints.iter().map(|j| j.rest_local).collect();
+            for (j, local) in locals.iter_mut().enumerate() {
+                let mut delta = Quat::IDENTITY;
+                for o in &self.osc[j] {
+                    let angle = o.offset + o.amp * (TAU * (o.freq * tau + o.phase)).sin();
+                    // A rest-world axis seen from the joint's own rest frame.
+                    let axis = (rest_rot[j].inverse() * o.axis).normalize();
+                    delta *= Quat::from_axis_angle(axis, angle);
+                }
+                local.rotation = (local.rotation * delta).normalize();
+                if rig.joints[j].parent.is_none() {
+                    let offset =
+                        self.travel * tau + Vec3::Y * self.bob.0 * (TAU * self.bob.1 * tau).sin();
+                    let target = self.specs[j].pos + offset;
+                    local.translation = rig.joints[j].pre.inverse().transform_point3(target);
+                }
+            }
+            let world = fk_unchecked(&rig, &locals);
+            frames.push(world.iter().map(|m| m.w_axis.truncate()).collect());
+            keyframes.push(locals);
+        }
+        rig.clips.push(Clip {
+            name: clip_name.to_string(),
+            fps: FPS,
+            frames,
+        });
+        ProceduralRig { rig, keyframes }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The mesh: a capsule around every bone, weights falling off smoothly into adjacent bones.
+
+fn smoothstep(e0: f32, e1: f32, x: f32) -> f32 {
+    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// The nearest Deform joint at or above `j`.
+fn deform_at_or_above(specs: &[Spec], mut j: Option<usize>) -> Option<usize> {
+    while let Some(i) = j {
+        if specs[i].kind == Kind::Deform {
+            return Some(i);
+        }
+        j = specs[i].parent;
+    }
+    None
+}
+
+fn capsule_mesh(specs: &[Spec]) -> Mesh {
+    let mut mesh = Mesh::default();
+    let mut rows: Vec<Vec<(u16, f32)>> = Vec::new();
+    for (j, s) in specs.iter().enumerate() {
+        let Some(p) = s.parent else { continue };
+        if s.kind == Kind::Control || specs[p].kind == Kind::Control {
+            continue;
+        }
+        let Some(owner) = deform_at_or_above(specs, Some(p)) else {
+            continue;
+        };
+        let end = (s.kind == Kind::Deform).then_some(j);
+        let start = deform_at_or_above(specs, specs[owner].parent);
+        add_capsule(
+            &mut mesh,
+            &mut rows,
+            [specs[p].pos, s.pos],
+            [specs[p].radius, s.radius],
+            [start, Some(owner), end],
+        );
+    }
+    let mut inf = Influences {
+        offsets: vec![0],
+        ..Influences::default()
+    };
+    for row in rows {
+        for (j, w) in row {
+            inf.joints.push(j);
+            inf.weights.push(w);
+        }
+        inf.offsets.push(inf.joints.len() as u32);
+    }
+    mesh.influences = inf;
+    mesh
+}
+
+/// Skin weights at parameter `t` along a bone owned by `owner`: up to half blends into the
+/// weighted joint above near `t = 0` and into the bone's end joint near `t = 1`, so weights are
+/// continuous where neighbouring capsules meet.
+fn weights_at(t: f32, [start, owner, end]: [Option<usize>; 3]) -> Vec<(u16, f32)> {
+    let a = end.map_or(0.0, |_| 0.5 * smoothstep(0.5, 1.0, t));
+    let b = start.map_or(0.0, |_| 0.5 * (1.0 - smoothstep(0.0, 0.5, t)));
+    let mut row = Vec::with_capacity(3);
+    if let Some(o) = owner {
+        row.push((o as u16, 1.0 - a - b));
+    }
+    if let (Some(e), true) = (end, a > 0.0) {
+        row.push((e as u16, a));
+    }
+    if let (Some(s), true) = (start, b > 0.0) {
+        row.push((s as u16, b));
+    }
+    row
+}
+
+fn add_capsule(
+    mesh: &mut Mesh,
+    rows: &mut Vec<Vec<(u16, f32)>>,
+    [a, b]: [Vec3; 2],
+    [ra, rb]: [f32; 2],
+    joints: [Option<usize>; 3],
+) {
+    let axis = b - a;
+    let len = axis.length();
+    if len < 1e-6 {
+        return;
+    }
+    let d = axis / len;
+    let (u, v) = d.any_orthonormal_pair();
+    let c45 = std::f32::consts::FRAC_1_SQRT_2;
+    // (axial offset from a, ring radius, weight parameter t); poles have radius 0.
+    let mut profile: Vec<(f32, f32, f32)> = vec![(-ra, 0.0, 0.0), (-ra * c45, ra * c45, 0.0)];
+    for k in 0..4 {
+        let t = k as f32 / 3.0;
+        profile.push((len * t, ra + (rb - ra) * t, t));
+    }
+    profile.push((len + rb * c45, rb * c45, 1.0));
+    profile.push((len + rb, 0.0, 1.0));
+
+    let base = mesh.positions.len() as u32;
+    let mut ring_start = Vec::with_capacity(profile.len());
+    for &(s, rho, t) in &profile {
+        ring_start.push(mesh.positions.len() as u32);
+        let count = if rho == 0.0 { 1 } else { SEGMENTS };
+        for i in 0..count {
+            let ang = TAU * i as f32 / SEGMENTS as f32;
+            let p = a + d * s + (u * ang.cos() + v * ang.sin()) * rho;
+            // Capsule normals point away from the nearest point of the core segment.
+            let core = a + d * s.clamp(0.0, len);
+            let nrm = (p - core).try_normalize().unwrap_or(d * s.signum());
+            mesh.positions.push(p);
+            mesh.normals.push(nrm);
+            rows.push(weights_at(t, joints));
+        }
+    }
+    let last = profile.len() - 1;
+    let ring = |k: usize, i: usize| ring_start[k] + (i % SEGMENTS) as u32;
+    for i in 0..SEGMENTS {
+        // Winding is counter-clockwise seen from outside (u × v = d).
+        mesh.triangles.push([base, ring(1, i + 1), ring(1, i)]);
+        for k in 1..last - 1 {
+            let (p0, p1) = (ring(k, i), ring(k, i + 1));
+            let (q0, q1) = (ring(k + 1, i), ring(k + 1, i + 1));
+            mesh.triangles.push([p0, p1, q1]);
+            mesh.triangles.push([p0, q1, q0]);
+        }
+        mesh.triangles
+            .push([ring_start[last], ring(last - 1, i), ring(last - 1, i + 1)]);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The creatures. Phases are in cycles; amplitudes in radians.
+
+const X: Vec3 = Vec3::X;
+const Y: Vec3 = Vec3::Y;
+const Z: Vec3 = Vec3::Z;
+
+fn v(x: f32, y: f32, z: f32) -> Vec3 {
+    Vec3::new(x, y, z)
+}
+
+fn quadruped(rng: &mut ChaCha8Rng) -> ProceduralRig {
+    let mut b = Builder::new(rng);
+    let body = b.vary(0.9, 1.3);
+    let leg = b.vary(0.45, 0.7);
+    let neck_len = b.vary(0.25, 0.4);
+    let tail_len = b.vary(0.3, 0.6);
+    let width = b.vary(0.12, 0.18);
+    let girth = b.vary(0.12, 0.17);
+    let h = leg + 0.05;
+
+    let hips = b.add("hips", None, v(0.0, h, -body / 2.0), Kind::Deform, girth);
+    let spine1 = b.bone("spine1", hips, v(0.0, h + 0.02, -body / 6.0), girth);
+    let spine2 = b.bone("spine2", spine1, v(0.0, h + 0.03, body / 6.0), girth);
+    let chest = b.bone("chest", spine2, v(0.0, h + 0.02, body / 2.0), girth * 1.05);
+    let neck = b.bone(
+        "neck",
+        chest,
+        b.pos(chest) + v(0.0, 0.08, 0.08),
+        girth * 0.6,
+    );
+    let head = b.bone(
+        "head",
+        neck,
+        b.pos(neck) + v(0.0, 0.6, 0.8) * neck_len,
+        girth * 0.7,
+    );
+    let _nose = b.bone("nose", head, b.pos(head) + v(0.0, -0.04, 0.25), girth * 0.4);
+    let tail1 = b.bone(
+        "tail1",
+        hips,
+        b.pos(hips) + v(0.0, 0.02, -0.1),
+        girth * 0.35,
+    );
+    let tail2 = b.bone(
+        "tail2",
+        tail1,
+        b.pos(tail1) + v(0.0, -0.05, -tail_len / 2.0),
+        0.04,
+    );
+    let tail3 = b.bone(
+        "tail3",
+        tail2,
+        b.pos(tail2) + v(0.0, -0.08, -tail_len / 2.0),
+        0.025,
+    );
+    for (j, phase) in [(spine1, 0.0), (spine2, 0.25)] {
+        b.osc(j, Y, 0.06, phase, 1.0, 0.0);
+    }
+    for (j, phase) in [(tail1, 0.0), (tail2, 0.15), (tail3, 0.3)] {
+        b.osc(j, Y, 0.35, phase, 1.0, 0.0);
+    }
+    b.osc(neck, X, 0.08, 0.0, 2.0, 0.0);
+    b.osc(head, X, 0.1, 0.25, 2.0, 0.0);
+
+    let mut ik_target = Vec3::ZERO;
+    for (front, side, phase) in [
+        (true, 1.0, 0.0),
+        (true, -1.0, 0.5),
+        (false, 1.0, 0.5),
+        (false, -1.0, 0.0),
+    ] {
+        let (parent, tag) = if front {
+            (chest, "front")
+        } else {
+            (hips, "back")
+        };
+        let lr = if side > 0.0 { "L" } else { "R" };
+        let z = b.pos(parent).z;
+        let upper_pos = v(side * width, h - 0.05, z);
+        let upper = b.add(
+            &format!("{tag}_upper_{lr}"),
+            Some(parent),
+            upper_pos,
+            Kind::Deform,
+            girth * 0.45,
+        );
+        if front {
+            // A non-joint socket node between the chest and the leg, as rigs often have.
+            b.specs[upper].pre = Mat4::from_rotation_translation(
+                Quat::from_rotation_z(side * 0.3),
+                v(side * 0.05, -0.02, 0.0),
+            );
+        }
+        let knee_z = if front { z + 0.03 } else { z - 0.05 };
+        let lower = b.bone(
+            &format!("{tag}_lower_{lr}"),
+            upper,
+            v(side * width, h * 0.5, knee_z),
+            0.045,
+        );
+        let foot = b.bone(
+            &format!("{tag}_foot_{lr}"),
+            lower,
+            v(side * width, 0.08, z - 0.02),
+            0.04,
+        );
+        let _toe = b.bone(
+            &format!("{tag}_toe_{lr}"),
+            foot,
+            v(side * width, 0.02, z + 0.1),
+            0.03,
+        );
+        b.osc(upper, X, 0.4, phase, 1.0, 0.0);
+        b.osc(lower, X, 0.3, phase + 0.25, 1.0, 0.1);
+        b.osc(foot, X, 0.25, phase + 0.5, 1.0, 0.0);
+        if front && side > 0.0 {
+            ik_target = b.pos(foot);
+        }
+    }
+    b.add("IK_paw_L", Some(hips), ik_target, Kind::Control, 0.0);
+    b.travel = v(0.0, 0.0, 1.6 * body);
+    b.bob = (0.02, 2.0);
+    b.finish("quadruped", Creature::Quadruped.clip_name())
+}
+
+fn biped(rng: &mut ChaCha8Rng) -> ProceduralRig {
+    let mut b = Builder::new(rng);
+    let hh = b.vary(1.5, 1.9);
+    let arm = b.vary(0.9, 1.1);
+    let hip_w = b.vary(0.05, 0.07);
+    let root = b.add("Root", None, Vec3::ZERO, Kind::Control, 0.0);
+    // The armature node: Z-up, centimetres, as many exporters write it.
+    b.specs[root].pre = Mat4::from_scale_rotation_translation(
+        Vec3::splat(0.01),
+        Quat::from_rotation_x(-FRAC_PI_2),
+        Vec3::ZERO,
+    );
+    let hips = b.bone("hips", root, v(0.0, 0.53 * hh, 0.0), 0.085 * hh);
+    let spine = b.bone("spine", hips, v(0.0, 0.62 * hh, 0.0), 0.08 * hh);
+    let chest = b.bone("chest", spine, v(0.0, 0.72 * hh, 0.0), 0.09 * hh);
+    let neck = b.bone("neck", chest, v(0.0, 0.84 * hh, 0.01), 0.035 * hh);
+    let head = b.bone("head", neck, v(0.0, 0.88 * hh, 0.01), 0.06 * hh);
+    let _top = b.bone("head_end", head, v(0.0, 0.99 * hh, 0.02), 0.055 * hh);
+    b.osc(spine, Y, 0.08, 0.0, 1.0, 0.0);
+    b.osc(chest, Y, 0.1, 0.5, 1.0, 0.0);
+    b.osc(head, X, 0.04, 0.0, 2.0, 0.0);
+    for (side, phase) in [(1.0f32, 0.0f32), (-1.0, 0.5)] {
+        let lr = if side > 0.0 { "L" } else { "R" };
+        let sh = b.bone(
+            &format!("shoulder_{lr}"),
+            chest,
+            v(side * 0.03 * hh, 0.81 * hh, 0.0),
+            0.04 * hh,
+        );
+        let up = b.bone(
+            &format!("upper_arm_{lr}"),
+            sh,
+            v(side * 0.11 * hh, 0.81 * hh, 0.0),
+            0.035 * hh,
+        );
+        let fore = b.bone(
+            &format!("forearm_{lr}"),
+            up,
+            v(side * 0.2 * hh * arm, (0.81 - 0.15 * arm) * hh, -0.01),
+            0.03 * hh,
+        );
+        let _hand = b.bone(
+            &format!("hand_{lr}"),
+            fore,
+            v(side * 0.27 * hh * arm, (0.81 - 0.28 * arm) * hh, 0.01),
+            0.025 * hh,
+        );
+        b.osc(up, X, 0.35, phase + 0.5, 1.0, 0.0);
+        b.osc(fore, X, 0.15, phase + 0.5, 1.0, -0.3);
+        let thigh = b.bone(
+            &format!("thigh_{lr}"),
+            hips,
+            v(side * hip_w * hh, 0.5 * hh, 0.0),
+            0.05 * hh,
+        );
+        let shin = b.bone(
+            &format!("shin_{lr}"),
+            thigh,
+            v(side * hip_w * hh, 0.28 * hh, 0.01),
+            0.04 * hh,
+        );
+        let foot = b.bone(
+            &format!("foot_{lr}"),
+            shin,
+            v(side * hip_w * hh, 0.045 * hh, -0.01),
+            0.03 * hh,
+        );
+        let _toe = b.bone(
+            &format!("toe_{lr}"),
+            foot,
+            v(side * hip_w * hh, 0.015 * hh, 0.08 * hh),
+            0.025 * hh,
+        );
+        b.osc(thigh, X, 0.45, phase, 1.0, 0.0);
+        b.osc(shin, X, 0.4, phase + 0.2, 1.0, 0.45);
+        b.osc(foot, X, 0.2, phase + 0.4, 1.0, 0.0);
+    }
+    b.add(
+        "IK_knee_pole_L",
+        Some(root),
+        v(hip_w * hh, 0.3 * hh, 0.3 * hh),
+        Kind::Control,
+        0.0,
+    );
+    b.travel = v(0.0, 0.0, 1.4 * hh / 1.7);
+    b.bob = (0.025, 2.0);
+    b.finish("biped", Creature::Biped.clip_name())
+}
+
+fn snake(rng: &mut ChaCha8Rng) -> ProceduralRig {
+    let mut b = Builder::new(rng);
+    let n = b.rng.random_range(9..=14usize);
+    let seg = b.vary(0.12, 0.18);
+    let r = b.vary(0.05, 0.08);
+    let head = b.add("head", None, v(0.0, r, 0.0), Kind::Deform, r * 1.3);
+    let _snout = b.bone("snout", head, v(0.0, r * 0.9, seg * 1.2), r * 0.8);
+    let neck = b.bone("neck", head, v(0.0, r, -seg), r);
+    let roll = b.add(
+        "neck_roll",
+        Some(neck),
+        v(0.0, r, -1.5 * seg),
+        Kind::Helper,
+        r,
+    );
+    b.osc(head, Y, 0.15, 0.0, 1.0, 0.0);
+    b.osc(neck, Y, 0.3, -1.0 / 6.0, 1.0, 0.0);
+    let mut prev = roll;
+    for i in 1..=n {
+        let taper = 1.0 - 0.6 * i as f32 / n as f32;
+        let j = b.bone(
+            &format!("body{i}"),
+            prev,
+            v(0.0, r, -(1.0 + i as f32) * seg),
+            r * taper,
+        );
+        b.osc(j, Y, 0.35, -(i as f32 + 1.0) / 6.0, 1.0, 0.0);
+        prev = j;
+    }
+    let tail_z = b.pos(prev).z - 0.8 * seg;
+    let _tail = b.bone("tail", prev, v(0.0, r, tail_z), r * 0.3);
+    b.travel = v(0.0, 0.0, n as f32 * seg * 0.5);
+    b.finish("snake", Creature::Snake.clip_name())
+}
+
+fn centipede_with(rng: &mut ChaCha8Rng, n: usize) -> ProceduralRig {
+    let mut b = Builder::new(rng);
+    let seg = b.vary(0.1, 0.14);
+    let w = b.vary(0.05, 0.07);
+    let leg = b.vary(0.12, 0.18);
+    let h = leg * 0.6;
+    let mut prev = b.add("body0", None, v(0.0, h, 0.0), Kind::Deform, w);
+    let head = b.bone("head", prev, v(0.0, h, 0.9 * seg), 0.9 * w);
+    let _jaw = b.bone("jaw", head, v(0.0, h - 0.3 * w, 1.6 * seg), 0.4 * w);
+    for (side, lr) in [(1.0f32, "L"), (-1.0, "R")] {
+        let ant = b.bone(
+            &format!("antenna_{lr}"),
+            head,
+            v(side * 0.5 * seg, h + 0.6 * w, 2.4 * seg),
+            0.12 * w,
+        );
+        b.osc(ant, X, 0.2, 0.0, 2.0, 0.0);
+    }
+    for i in 0..n {
+        let z = -(i as f32) * seg;
+        let body = if i == 0 {
+            prev
+        } else {
+            b.bone(&format!("body{i}"), prev, v(0.0, h, z), w)
+        };
+        b.osc(body, Y, 0.12, -(i as f32) / 5.0, 1.0, 0.0);
+        for (side, lr) in [(1.0f32, "L"), (-1.0, "R")] {
+            let upper = b.bone(
+                &format!("leg{i}_upper_{lr}"),
+                body,
+                v(side * w * 1.1, h, z),
+                0.35 * w,
+            );
+            let _tip = b.bone(
+                &format!("leg{i}_tip_{lr}"),
+                upper,
+                v(side * (w + leg), 0.01, z + 0.02),
+                0.2 * w,
+            );
+            let phase = i as f32 * 0.2 + if side > 0.0 { 0.0 } else { 0.5 };
+            b.osc(upper, Y, 0.35, phase, 1.0, 0.0);
+            b.osc(upper, Z, 0.2 * side, phase + 0.25, 1.0, 0.0);
+        }
+        prev = body;
+    }
+    let tail_z = b.pos(prev).z - 0.8 * seg;
+    let _tail = b.bone("tail", prev, v(0.0, h, tail_z), 0.5 * w);
+    b.travel = v(0.0, 0.0, n as f32 * seg * 0.6);
+    b.finish("centipede", Creature::Centipede.clip_name())
+}
+
+fn bird(rng: &mut ChaCha8Rng) -> ProceduralRig {
+    let mut b = Builder::new(rng);
+    let s = b.vary(0.8, 1.2);
+    let span = b.vary(0.9, 1.3);
+    let h = b.vary(0.35, 0.5) * s;
+    let hips = b.add("hips", None, v(0.0, h, 0.0), Kind::Deform, 0.08 * s);
+    let spine = b.bone("spine", hips, v(0.0, h + 0.05 * s, 0.08 * s), 0.085 * s);
+    let chest = b.bone("chest", spine, v(0.0, h + 0.08 * s, 0.16 * s), 0.08 * s);
+    let neck1 = b.bone("neck1", chest, v(0.0, h + 0.16 * s, 0.22 * s), 0.04 * s);
+    let neck2 = b.bone("neck2", neck1, v(0.0, h + 0.26 * s, 0.25 * s), 0.035 * s);
+    let head = b.bone("head", neck2, v(0.0, h + 0.33 * s, 0.27 * s), 0.045 * s);
+    let _beak = b.bone("beak", head, v(0.0, h + 0.32 * s, 0.37 * s), 0.015 * s);
+    b.osc(neck1, X, 0.1, 0.0, 2.0, 0.0);
+    b.osc(head, X, 0.1, 0.25, 2.0, 0.0);
+    for side in [1.0f32, -1.0] {
+        let lr = if side > 0.0 { "L" } else { "R" };
+        let wy = h + 0.1 * s;
+        let sh = b.bone(
+            &format!("shoulder_{lr}"),
+            chest,
+            v(side * 0.06 * s, wy, 0.16 * s),
+            0.03 * s,
+        );
+        let up = b.bone(
+            &format!("wing_upper_{lr}"),
+            sh,
+            v(side * 0.1 * s, wy, 0.15 * s),
+            0.03 * s,
+        );
+        let fore = b.bone(
+            &format!("wing_fore_{lr}"),
+            up,
+            v(side * 0.3 * s * span, wy, 0.12 * s),
+            0.025 * s,
+        );
+        let _hand = b.bone(
+            &format!("wing_hand_{lr}"),
+            fore,
+            v(side * 0.5 * s * span, wy, 0.08 * s),
+            0.015 * s,
+        );
+        b.osc(sh, Z, 0.1 * side, 0.0, 2.0, 0.0);
+        b.osc(up, Z, 0.7 * side, 0.0, 2.0, 0.0);
+        b.osc(fore, Z, 0.4 * side, 0.1, 2.0, 0.0);
+        let thigh = b.bone(
+            &format!("thigh_{lr}"),
+            hips,
+            v(side * 0.05 * s, h - 0.03 * s, 0.02 * s),
+            0.03 * s,
+        );
+        let shin = b.bone(
+            &format!("shin_{lr}"),
+            thigh,
+            v(side * 0.06 * s, 0.5 * h, 0.04 * s),
+            0.015 * s,
+        );
+        let _foot = b.bone(
+            &format!("foot_{lr}"),
+            shin,
+            v(side * 0.06 * s, 0.01, 0.09 * s),
+            0.012 * s,
+        );
+        b.osc(thigh, X, 0.1, 0.0, 2.0, 0.0);
+    }
+    let tail1 = b.bone("tail1", hips, v(0.0, h, -0.1 * s), 0.05 * s);
+    let _tail2 = b.bone("tail2", tail1, v(0.0, h + 0.02 * s, -0.25 * s), 0.02 * s);
+    b.osc(tail1, X, 0.1, 0.0, 2.0, 0.0);
+    b.travel = v(0.0, 0.0, 0.5 * s);
+    b.bob = (0.05 * s, 2.0);
+    b.finish("bird", Creature::Bird.clip_name())
+}

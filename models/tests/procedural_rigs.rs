@@ -1,0 +1,171 @@
+//! The procedural creatures: sizes, node sets, skin weights, mesh, clip and determinism.
+
+use glam::Vec3;
+use models::rig::kinematics::fk;
+use models::rig::procedural::{self, Creature, KEYFRAMES, centipede};
+
+#[test]
+fn joint_counts_are_in_their_ranges() {
+    for seed in 0..6 {
+        for (kind, lo, hi) in [
+            (Creature::Quadruped, 20, 30),
+            (Creature::Biped, 20, 25),
+            (Creature::Snake, 12, 20),
+            (Creature::Centipede, 40, 60),
+            (Creature::Bird, 18, 30),
+        ] {
+            let n = procedural::build(kind, seed).rig.joints.len();
+            assert!((lo..=hi).contains(&n), "{kind:?} seed {seed}: {n} joints");
+        }
+    }
+    let bench = centipede(9, 0).rig;
+    assert_eq!(bench.joints.len(), 50);
+    assert_eq!(bench.nodes.len(), 50);
+}
+
+#[test]
+fn node_set_is_exactly_the_weighted_joints() {
+    for kind in Creature::ALL {
+        let rig = procedural::build(kind, 1).rig;
+        let mesh = rig.mesh.as_ref().unwrap();
+        let mut weighted = vec![false; rig.joints.len()];
+        for (&j, &w) in mesh.influences.joints.iter().zip(&mesh.influences.weights) {
+            assert!(w > 0.0);
+            weighted[j as usize] = true;
+        }
+        for (j, joint) in rig.joints.iter().enumerate() {
+            assert_eq!(joint.is_node, weighted[j], "{kind:?} {}", joint.name);
+            if let Some(p) = joint.parent {
+                assert!(p < j);
+            }
+        }
+        let flagged: Vec<usize> = (0..rig.joints.len()).filter(|&j| weighted[j]).collect();
+        assert_eq!(rig.nodes, flagged);
+    }
+    // The creatures that exercise unweighted joints have them where documented.
+    let unweighted = |kind| -> Vec<String> {
+        let rig = procedural::build(kind, 0).rig;
+        rig.joints
+            .iter()
+            .filter(|j| !j.is_node)
+            .map(|j| j.name.clone())
+            .collect()
+    };
+    assert_eq!(unweighted(Creature::Quadruped), ["IK_paw_L"]);
+    assert_eq!(unweighted(Creature::Biped), ["Root", "IK_knee_pole_L"]);
+    assert_eq!(unweighted(Creature::Snake), ["neck_roll"]);
+    let biped = procedural::build(Creature::Biped, 0).rig;
+    let hips = biped.joints.iter().position(|j| j.name == "hips").unwrap();
+    let hips_node = biped.nodes.iter().position(|&j| j == hips).unwrap();
+    assert_eq!(
+        biped.node_parents[hips_node], None,
+        "hips are a root node under Root"
+    );
+    assert!(!biped.joints[0].pre.abs_diff_eq(glam::Mat4::IDENTITY, 1e-3));
+}
+
+#[test]
+fn skin_weights_are_smooth_normalised_and_few() {
+    for kind in Creature::ALL {
+        let rig = procedural::build(kind, 2).rig;
+        let mesh = rig.mesh.as_ref().unwrap();
+        let n = mesh.positions.len();
+        assert!((500..10_000).contains(&n), "{kind:?}: {n} vertices");
+        assert_eq!(mesh.normals.len(), n);
+        let mut blended = 0;
+        for v in 0..n {
+            let row: Vec<(usize, f32)> = mesh.influences.of(v).collect();
+            assert!((1..=3).contains(&row.len()));
+            let sum: f32 = row.iter().map(|r| r.1).sum();
+            assert!(
+                (sum - 1.0).abs() < 1e-5,
+                "{kind:?} vertex {v}: weights sum to {sum}"
+            );
+            if row.len() > 1 {
+                blended += 1;
+            }
+        }
+        assert!(
+            blended * 3 > n,
+            "{kind:?}: weights should blend between bones"
+        );
+    }
+}
+
+#[test]
+fn mesh_is_closed_outward_and_has_unit_normals() {
+    for kind in Creature::ALL {
+        let rig = procedural::build(kind, 3).rig;
+        let mesh = rig.mesh.as_ref().unwrap();
+        for nrm in &mesh.normals {
+            assert!((nrm.length() - 1.0).abs() < 1e-4);
+        }
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            let [a, b, c] = tri.map(|i| mesh.positions[i as usize]);
+            let face = (b - a).cross(c - a);
+            assert!(face.length() > 0.0, "{kind:?} triangle {t} is degenerate");
+            let avg: Vec3 = tri.iter().map(|&i| mesh.normals[i as usize]).sum();
+            assert!(face.dot(avg) > 0.0, "{kind:?} triangle {t} faces inward");
+        }
+        // Every edge is shared by exactly two triangles: each capsule is closed.
+        let mut edges = std::collections::HashMap::new();
+        for tri in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+            }
+        }
+        assert!(
+            edges.values().all(|&c| c == 2),
+            "{kind:?}: open or non-manifold mesh"
+        );
+    }
+}
+
+#[test]
+fn clip_matches_fk_of_the_keyframes() {
+    for kind in Creature::ALL {
+        let built = procedural::build(kind, 0);
+        let clip = &built.rig.clips[0];
+        assert_eq!(clip.name, kind.clip_name());
+        assert_eq!(built.keyframes.len(), KEYFRAMES);
+        assert!((20..=40).contains(&KEYFRAMES));
+        assert_eq!(clip.frames.len(), KEYFRAMES);
+        for (k, locals) in built.keyframes.iter().enumerate() {
+            let world = fk(&built.rig, locals).unwrap();
+            for (j, m) in world.iter().enumerate() {
+                assert!((m.w_axis.truncate() - clip.frames[k][j]).length() < 1e-5);
+            }
+            // Non-root joints keep their rest translation and scale: bone lengths are exact.
+            for (l, joint) in locals.iter().zip(&built.rig.joints) {
+                if joint.parent.is_some() {
+                    assert_eq!(l.translation, joint.rest_local.translation);
+                    assert_eq!(l.scale, joint.rest_local.scale);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_rig_other_seed_other_proportions() {
+    for kind in Creature::ALL {
+        let a = procedural::build(kind, 11);
+        let b = procedural::build(kind, 11);
+        assert_eq!(a, b);
+        let c = procedural::build(kind, 12);
+        assert_ne!(
+            a.rig.joint_rest_positions(),
+            c.rig.joint_rest_positions(),
+            "{kind:?}"
+        );
+    }
+}
+
+#[test]
+fn creature_names_round_trip() {
+    for kind in Creature::ALL {
+        assert_eq!(Creature::from_name(kind.name()), Some(kind));
+    }
+    assert_eq!(Creature::from_name("dragon"), None);
+}
