@@ -1,1 +1,71 @@
-//! (net: filled in by its owner.)
+//! The pose denoiser f_θ (DESIGN.md §3): tokens per node, skeletal graph attention, an MLP
+//! head predicting the clean normalised offsets x0; its config and weights I/O.
+//!
+//! The API works on plain normalised arrays, not on `Rig`s:
+//! 1. [`RigCondition::new`] takes normalised rest positions, normalised node features and
+//!    parents, and derives the topology relations.
+//! 2. [`Denoiser::prepare`] turns it into a [`PreparedRig`]: the per-rig cache that stays
+//!    constant over the denoising steps.
+//! 3. [`Denoiser::forward`] denoises a batch whose rows may mix rigs, sizes and timesteps.
+//!
+//! Training: build a `VarMap`, `Denoiser::new(VarBuilder::from_varmap(..), &cfg)`, call
+//! `prepare` + `forward` (default [`Ops::Differentiable`]) and back-propagate
+//! ([`init::seeded`] gives a reproducible initialisation of the same VarMap); save with
+//! [`weights::save`]. Inference: [`weights::load_dir`] / [`weights::load_bytes`].
+
+pub mod attention;
+pub mod config;
+pub mod denoiser;
+pub mod init;
+pub mod layers;
+pub mod relations;
+pub mod weights;
+
+pub use config::{DenoiserConfig, MAX_NODES, ModelMeta};
+pub use denoiser::{Denoiser, PreparedRig};
+pub use layers::Ops;
+pub use relations::{EdgeType, RigCondition};
+pub use weights::{LoadedModel, ModelCard};
+
+use crate::diffusion::schedule::ScheduleError;
+
+/// Errors of the network layer.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    /// Caller input is malformed: names the field and the problem.
+    #[error("invalid {field}: {msg}")]
+    Input {
+        /// The offending argument or field.
+        field: &'static str,
+        /// What is wrong with it.
+        msg: String,
+    },
+    /// A config or metadata value is unusable.
+    #[error("bad config field {field}: {msg}")]
+    Config {
+        /// The offending field.
+        field: &'static str,
+        /// What is wrong with it.
+        msg: String,
+    },
+    /// A weights file is malformed or does not match its config.
+    #[error("weights: {0}")]
+    Weights(String),
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A JSON document did not parse.
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+    /// The noise schedule could not be built.
+    #[error(transparent)]
+    Schedule(#[from] ScheduleError),
+    /// A tensor operation failed.
+    #[error("tensor: {0}")]
+    Candle(#[from] candle_core::Error),
+}

@@ -1,0 +1,257 @@
+//! vips-bench: speed of the pose denoiser and its samplers on this CPU.
+//!
+//! Runs a model of any size with random weights (or a trained one with `--weights DIR`) on a
+//! random tree rig and reports, as medians over `--repeats` runs: 10 poses DDPM-100 and
+//! DDIM-25 wall time, DDIM-25 throughput at several batch sizes, the analytic model FLOPs per
+//! pose-step, achieved GFLOP/s, a measured candle f32 GEMM peak (2048³) and the GEMM rate on
+//! the model's own shapes, and resident memory.
+//!
+//! The thread count is set before candle starts: candle's GEMM uses a rayon pool sized by
+//! RAYON_NUM_THREADS and its element-wise ops a barrier pool sized by CANDLE_NUM_THREADS
+//! (falling back to RAYON_NUM_THREADS, then to the physical core count).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device, Tensor};
+use clap::Parser;
+use models::diffusion::{self, Sampler};
+use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition, weights};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[derive(Parser, Debug)]
+#[command(about = "Benchmark the vips pose denoiser")]
+struct Args {
+    /// Token width.
+    #[arg(long, default_value_t = 128)]
+    d: usize,
+    /// Transformer layers.
+    #[arg(long, default_value_t = 4)]
+    layers: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 4)]
+    heads: usize,
+    /// FFN width.
+    #[arg(long, default_value_t = 1024)]
+    ffn: usize,
+    /// Feature length per node.
+    #[arg(long, default_value_t = 32)]
+    features: usize,
+    /// Joints of the benchmark rig.
+    #[arg(long, default_value_t = 50)]
+    joints: usize,
+    /// Benchmark a trained model directory instead of random weights.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Compute threads (sets RAYON_NUM_THREADS and CANDLE_NUM_THREADS).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Repeats per measurement (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Batch sizes for the DDIM-25 throughput table.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,32,128")]
+    batches: Vec<usize>,
+    /// Side of the square GEMM used as the peak reference.
+    #[arg(long, default_value_t = 2048)]
+    gemm: usize,
+    /// Skip the throughput table (quick latency check).
+    #[arg(long)]
+    latency_only: bool,
+}
+
+struct Stats {
+    median: f64,
+    min: f64,
+    max: f64,
+}
+
+fn time<F: FnMut() -> Result<()>>(repeats: usize, mut f: F) -> Result<Stats> {
+    f()?; // warm-up: allocator, thread pools, caches
+    let mut v = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        f()?;
+        v.push(t.elapsed().as_secs_f64());
+    }
+    v.sort_by(f64::total_cmp);
+    Ok(Stats {
+        median: v[v.len() / 2],
+        min: v[0],
+        max: v[v.len() - 1],
+    })
+}
+
+fn rss_kib(field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// A random tree: node i hangs under a random node among the previous four (long limbs with
+/// branches, like real skeletons).
+fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let f = model.config().feature_dim;
+    let parents: Vec<Option<usize>> = (0..joints)
+        .map(|i| {
+            if i == 0 {
+                None
+            } else {
+                Some(rng.random_range(i.saturating_sub(4)..i))
+            }
+        })
+        .collect();
+    let rest: Vec<[f32; 3]> = (0..joints)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-0.5..0.5)))
+        .collect();
+    let feats: Vec<Vec<f32>> = (0..joints)
+        .map(|_| (0..f).map(|_| rng.random_range(-1.0..1.0)).collect())
+        .collect();
+    let cond = RigCondition::new(&rest, &feats, &parents, model.device())?;
+    Ok(Arc::new(model.prepare(&cond)?))
+}
+
+fn gemm_gflops(m: usize, k: usize, n: usize, repeats: usize) -> Result<f64> {
+    let dev = Device::Cpu;
+    let a = Tensor::ones((m, k), DType::F32, &dev)?.affine(0.5, 0.1)?;
+    let b = Tensor::ones((k, n), DType::F32, &dev)?.affine(0.25, 0.2)?;
+    let s = time(repeats, || {
+        let c = a.matmul(&b)?;
+        std::hint::black_box(c);
+        Ok(())
+    })?;
+    Ok(2.0 * (m * k * n) as f64 / s.median / 1e9)
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    if args.threads == 0 {
+        bail!("--threads must be ≥ 1");
+    }
+    // SAFETY: set before any other thread exists (candle's pools start lazily on first use).
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
+        std::env::set_var("CANDLE_NUM_THREADS", args.threads.to_string());
+    }
+    let device = Device::Cpu;
+    let (model, label) = match &args.weights {
+        Some(dir) => {
+            let m =
+                weights::load_dir(dir, &device).with_context(|| format!("{}", dir.display()))?;
+            (m.model, format!("trained model {}", dir.display()))
+        }
+        None => {
+            let cfg = DenoiserConfig {
+                d_model: args.d,
+                layers: args.layers,
+                heads: args.heads,
+                ffn: args.ffn,
+                feature_dim: args.features,
+                ..DenoiserConfig::default()
+            };
+            (
+                weights::random_model(&cfg, 1, &device)?,
+                "random weights".to_string(),
+            )
+        }
+    };
+    let cfg = model.config().clone();
+    let rig = bench_rig(&model, args.joints)?;
+    let rss_model = rss_kib("VmRSS:");
+    let fps = cfg.flops_per_pose_step(args.joints);
+    println!("# vips-bench");
+    println!(
+        "model: {label}; d {} layers {} heads {} ffn {} features {}; {} parameters",
+        cfg.d_model,
+        cfg.layers,
+        cfg.heads,
+        cfg.ffn,
+        cfg.feature_dim,
+        cfg.parameter_count()
+    );
+    println!(
+        "rig: {} joints; threads {}; repeats {} (median [min–max])",
+        args.joints, args.threads, args.repeats
+    );
+    println!(
+        "model FLOPs per pose-step (matmuls, analytic): {:.3} MFLOP",
+        fps as f64 / 1e6
+    );
+
+    let peak = gemm_gflops(args.gemm, args.gemm, args.gemm, args.repeats)?;
+    let tokens = 32 * args.joints;
+    let ffn_shape = gemm_gflops(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?;
+    let qkv_shape = gemm_gflops(tokens, cfg.d_model, 3 * cfg.d_model, args.repeats.max(5))?;
+    println!(
+        "candle f32 GEMM: {}³ {peak:.1} GFLOP/s; model shapes at batch 32: FFN [{tokens}×{}]·[{}×{}] {ffn_shape:.1} GFLOP/s, QKV [{tokens}×{}]·[{}×{}] {qkv_shape:.1} GFLOP/s",
+        args.gemm,
+        cfg.d_model,
+        cfg.d_model,
+        cfg.ffn,
+        cfg.d_model,
+        cfg.d_model,
+        3 * cfg.d_model
+    );
+
+    let run = |rows: usize, sampler: Sampler| -> Result<Stats> {
+        time(args.repeats, || {
+            let out = diffusion::sample(&model, &rig, rows, sampler, 1)?;
+            std::hint::black_box(out);
+            Ok(())
+        })
+    };
+    let ddim25 = Sampler::Ddim {
+        steps: 25,
+        eta: 0.0,
+    };
+    let ddpm = run(10, Sampler::Ddpm)?;
+    let ddim = run(10, ddim25)?;
+    let gf =
+        |poses: usize, steps: usize, secs: f64| (fps * (poses * steps) as u64) as f64 / secs / 1e9;
+    println!();
+    println!("| measurement | median s | min–max s | GFLOP/s | % of GEMM peak |");
+    println!("|---|---|---|---|---|");
+    for (name, s, steps) in [
+        ("10 poses DDPM-100", &ddpm, 100),
+        ("10 poses DDIM-25", &ddim, 25),
+    ] {
+        let g = gf(10, steps, s.median);
+        println!(
+            "| {name} | {:.4} | {:.4}–{:.4} | {g:.1} | {:.0}% |",
+            s.median,
+            s.min,
+            s.max,
+            100.0 * g / peak
+        );
+    }
+    if !args.latency_only {
+        println!();
+        println!("| batch (DDIM-25) | median s | poses/s | GFLOP/s | % of GEMM peak |");
+        println!("|---|---|---|---|---|");
+        for &b in &args.batches {
+            if b == 0 || b > diffusion::MAX_ROWS {
+                bail!("batch {b} is not in 1..={}", diffusion::MAX_ROWS);
+            }
+            let s = run(b, ddim25)?;
+            let g = gf(b, 25, s.median);
+            println!(
+                "| {b} | {:.4} | {:.1} | {g:.1} | {:.0}% |",
+                s.median,
+                b as f64 / s.median,
+                100.0 * g / peak
+            );
+        }
+    }
+    println!();
+    println!(
+        "memory: RSS after model + one prepared rig {} MiB (rig cache {} KiB); peak RSS {} MiB",
+        rss_model.map_or("?".into(), |k| format!("{:.1}", k as f64 / 1024.0)),
+        rig.tensor_bytes() / 1024,
+        rss_kib("VmHWM:").map_or("?".into(), |k| format!("{:.1}", k as f64 / 1024.0)),
+    );
+    Ok(())
+}

@@ -1,0 +1,410 @@
+//! Step-level engine for continuous batching.
+//!
+//! A [`Job`] is one request: a rig, some rows (poses), a plan of [`Move`]s and one RNG per
+//! row. [`step_jobs`] advances every unfinished job by one move with ONE batched forward
+//! over all their rows, whatever their rigs, sizes and timesteps. A server can add and
+//! remove jobs between calls; a job's result does not depend on its batch companions
+//! beyond float rounding in differently shaped matrix products.
+//!
+//! Guided jobs need the gradient of the energy through the network at the current state;
+//! [`step_jobs`] runs that in its own differentiable forward over all guided rows (rows are
+//! independent, so the gradient of the summed energy gives every row its own gradient), then
+//! lets the guided rows join the shared forward with their guided inputs P̂ᵗ.
+//!
+//! Reproducibility: noise comes from one ChaCha8 stream per row (seed, stream = row index),
+//! never from the device RNG, so the same seed, rig and plan give bit-identical results
+//! when run in the same batch arrangement.
+
+use std::sync::Arc;
+
+use candle_core::{DType, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::DiffusionError;
+use super::guidance::{Guidance, GuidedRow, batch_energy};
+use super::schedule::Schedule;
+use super::step::{Coeffs, Move, ddim_moves, ddpm_moves, invert_moves};
+use crate::net::{Denoiser, Ops, PreparedRig};
+
+/// Largest number of rows one job may hold.
+pub const MAX_ROWS: usize = 4096;
+
+/// A sampler plan.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sampler {
+    /// Ancestral DDPM over all T steps.
+    Ddpm,
+    /// DDIM with `steps` ∈ 1..=T steps and stochasticity `eta` ∈ [0, 1].
+    Ddim {
+        /// Number of steps.
+        steps: usize,
+        /// η (0 = deterministic).
+        eta: f32,
+    },
+}
+
+impl Sampler {
+    /// The plan of this sampler.
+    pub fn moves(&self, schedule: &Schedule) -> Result<Vec<Move>, DiffusionError> {
+        match *self {
+            Sampler::Ddpm => Ok(ddpm_moves(schedule)),
+            Sampler::Ddim { steps, eta } => ddim_moves(schedule, steps, eta),
+        }
+    }
+}
+
+/// What a job computes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobKind {
+    /// Sample poses (from seeded noise or a given start noise).
+    Sample(Sampler),
+    /// DDIM-invert given poses (the job's `start`) to noise with `steps` steps.
+    Invert {
+        /// Number of steps (1..=T).
+        steps: usize,
+    },
+    /// Sample under energy guidance.
+    Guided {
+        /// The underlying sampler.
+        sampler: Sampler,
+        /// The energy and its step control.
+        guidance: Guidance,
+    },
+}
+
+/// The request-level parameters of a job.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobSpec {
+    /// What to compute.
+    pub kind: JobKind,
+    /// Number of rows (poses).
+    pub rows: usize,
+    /// Seed of the per-row noise streams.
+    pub seed: u64,
+    /// Start state, `rows × n × 3` row-major: the noise x_T for sampling (drawn from the
+    /// seed when `None`), the clean poses x0 for inversion (required).
+    pub start: Option<Vec<f32>>,
+}
+
+/// One request in flight.
+#[derive(Debug)]
+pub struct Job {
+    rig: Arc<PreparedRig>,
+    rows: usize,
+    x: Vec<f32>,
+    moves: Vec<Move>,
+    coeffs: Vec<Coeffs>,
+    cursor: usize,
+    rngs: Vec<ChaCha8Rng>,
+    guidance: Option<Guidance>,
+}
+
+impl Job {
+    /// Validates `spec` against the rig and schedule and builds the job.
+    pub fn new(
+        rig: Arc<PreparedRig>,
+        spec: JobSpec,
+        schedule: &Schedule,
+    ) -> Result<Self, DiffusionError> {
+        let n = rig.len();
+        if spec.rows == 0 || spec.rows > MAX_ROWS {
+            return Err(DiffusionError::Input {
+                field: "rows",
+                msg: format!("{} is not in 1..={MAX_ROWS}", spec.rows),
+            });
+        }
+        let (moves, guidance) = match spec.kind {
+            JobKind::Sample(s) => (s.moves(schedule)?, None),
+            JobKind::Invert { steps } => (invert_moves(schedule, steps)?, None),
+            JobKind::Guided { sampler, guidance } => {
+                guidance.validate(rig.rest())?;
+                (sampler.moves(schedule)?, Some(guidance))
+            }
+        };
+        let coeffs = moves
+            .iter()
+            .map(|m| m.coeffs(schedule))
+            .collect::<Result<_, _>>()?;
+        let mut rngs: Vec<ChaCha8Rng> = (0..spec.rows)
+            .map(|r| {
+                let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+                rng.set_stream(r as u64);
+                rng
+            })
+            .collect();
+        let len = spec.rows * n * 3;
+        let inverting = moves.iter().any(|m| matches!(m, Move::Invert { .. }));
+        let x = match spec.start {
+            Some(x) => {
+                if x.len() != len {
+                    return Err(DiffusionError::Input {
+                        field: "start",
+                        msg: format!("has {} values, rows × nodes × 3 = {len}", x.len()),
+                    });
+                }
+                if let Some(i) = x.iter().position(|v| !v.is_finite()) {
+                    return Err(DiffusionError::Input {
+                        field: "start",
+                        msg: format!("value {i} is not finite"),
+                    });
+                }
+                x
+            }
+            None if inverting => {
+                return Err(DiffusionError::Input {
+                    field: "start",
+                    msg: "inversion needs the poses to invert".into(),
+                });
+            }
+            None => {
+                let mut x = Vec::with_capacity(len);
+                for rng in &mut rngs {
+                    x.extend((0..n * 3).map(|_| -> f32 { StandardNormal.sample(rng) }));
+                }
+                x
+            }
+        };
+        Ok(Self {
+            rig,
+            rows: spec.rows,
+            x,
+            moves,
+            coeffs,
+            cursor: 0,
+            rngs,
+            guidance,
+        })
+    }
+
+    /// Whether every move has run.
+    pub fn is_done(&self) -> bool {
+        self.cursor >= self.moves.len()
+    }
+
+    /// The result (`rows × n × 3`: poses x0, or noise for inversion) once done.
+    pub fn output(&self) -> Option<&[f32]> {
+        self.is_done().then_some(self.x.as_slice())
+    }
+
+    /// Takes the result out of a finished job.
+    pub fn into_output(self) -> Option<Vec<f32>> {
+        self.is_done().then_some(self.x)
+    }
+
+    /// The current state (`rows × n × 3`).
+    pub fn state(&self) -> &[f32] {
+        &self.x
+    }
+
+    /// Moves already run.
+    pub fn steps_done(&self) -> usize {
+        self.cursor
+    }
+
+    /// Moves in the plan.
+    pub fn steps_total(&self) -> usize {
+        self.moves.len()
+    }
+
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// The rig.
+    pub fn rig(&self) -> &Arc<PreparedRig> {
+        &self.rig
+    }
+
+    fn current(&self) -> Option<(Move, Coeffs)> {
+        Some((
+            *self.moves.get(self.cursor)?,
+            *self.coeffs.get(self.cursor)?,
+        ))
+    }
+}
+
+/// Advances every unfinished job in `jobs` by one move: one differentiable forward over all
+/// guided rows (if any), then one batched forward over all rows. `schedule` must be the
+/// model's own.
+pub fn step_jobs(
+    model: &Denoiser,
+    schedule: &Schedule,
+    jobs: &mut [&mut Job],
+) -> Result<(), DiffusionError> {
+    if schedule != model.schedule().as_ref() {
+        return Err(DiffusionError::Input {
+            field: "schedule",
+            msg: "is not the schedule the model was built for".into(),
+        });
+    }
+    let active: Vec<usize> = (0..jobs.len()).filter(|&i| !jobs[i].is_done()).collect();
+    if active.is_empty() {
+        return Ok(());
+    }
+    let guided: Vec<usize> = active
+        .iter()
+        .copied()
+        .filter(|&i| jobs[i].guidance.is_some())
+        .collect();
+    let guided_inputs = if guided.is_empty() {
+        Vec::new()
+    } else {
+        guide(model, jobs, &guided)?
+    };
+
+    // The shared forward: guided rows use their guided input P̂ᵗ.
+    let mut inputs: Vec<&[f32]> = Vec::with_capacity(active.len());
+    for &i in &active {
+        match guided.iter().position(|&g| g == i) {
+            Some(k) => inputs.push(&guided_inputs[k]),
+            None => inputs.push(&jobs[i].x),
+        }
+    }
+    let batch_jobs: Vec<&Job> = active.iter().map(|&i| &*jobs[i]).collect();
+    let (x0, jmax) = predict(model, &batch_jobs, &inputs, model.ops())?;
+    drop(batch_jobs);
+
+    let mut row0 = 0;
+    for &i in &active {
+        let job = &mut *jobs[i];
+        let n = job.rig.len();
+        let (_, c) = job
+            .current()
+            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
+        for r in 0..job.rows {
+            let pred = &x0[(row0 + r) * jmax * 3..][..n * 3];
+            let x = &mut job.x[r * n * 3..(r + 1) * n * 3];
+            let rng = &mut job.rngs[r];
+            for (xv, &p) in x.iter_mut().zip(pred) {
+                let mut v = c.x0 * p + c.x * *xv;
+                if c.noise > 0.0 {
+                    let z: f32 = StandardNormal.sample(rng);
+                    v += c.noise * z;
+                }
+                *xv = v;
+            }
+        }
+        row0 += job.rows;
+        job.cursor += 1;
+    }
+    Ok(())
+}
+
+/// One forward over the rows of `jobs` with the given per-job inputs (`rows × n × 3`
+/// each). Returns the predictions flattened as `[B, Jmax, 3]` and Jmax.
+fn predict(
+    model: &Denoiser,
+    jobs: &[&Job],
+    inputs: &[&[f32]],
+    ops: Ops,
+) -> Result<(Vec<f32>, usize), DiffusionError> {
+    let (x, t, rows, jmax) = assemble(jobs, inputs)?;
+    let out = model.forward_with(&rows, &x, &t, ops)?;
+    Ok((out.flatten_all()?.to_vec1()?, jmax))
+}
+
+type Batch<'a> = (Tensor, Tensor, Vec<&'a PreparedRig>, usize);
+
+fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, DiffusionError> {
+    let device = jobs
+        .first()
+        .map(|j| j.rig.device())
+        .ok_or_else(|| DiffusionError::Plan("empty batch".into()))?;
+    let jmax = jobs.iter().map(|j| j.rig.len()).max().unwrap_or(1);
+    let b: usize = jobs.iter().map(|j| j.rows).sum();
+    let mut x = vec![0f32; b * jmax * 3];
+    let mut t = Vec::with_capacity(b);
+    let mut rows = Vec::with_capacity(b);
+    let mut row = 0;
+    for (job, input) in jobs.iter().zip(inputs) {
+        let n = job.rig.len();
+        let (m, _) = job
+            .current()
+            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
+        for r in 0..job.rows {
+            x[row * jmax * 3..][..n * 3].copy_from_slice(&input[r * n * 3..(r + 1) * n * 3]);
+            t.push(m.model_t() as f32);
+            rows.push(job.rig.as_ref());
+            row += 1;
+        }
+    }
+    let x = Tensor::from_vec(x, (b, jmax, 3), device)?;
+    let t = Tensor::from_vec(t, b, device)?;
+    Ok((x, t, rows, jmax))
+}
+
+/// The guided inputs P̂ᵗ of the jobs `guided` (indices into `jobs`), one vector each.
+fn guide(
+    model: &Denoiser,
+    jobs: &[&mut Job],
+    guided: &[usize],
+) -> Result<Vec<Vec<f32>>, DiffusionError> {
+    let gjobs: Vec<&Job> = guided.iter().map(|&i| &*jobs[i]).collect();
+    let inputs: Vec<&[f32]> = gjobs.iter().map(|j| j.x.as_slice()).collect();
+    let (x, t, rows, jmax) = assemble(&gjobs, &inputs)?;
+    let device = x.device().clone();
+    let var = Var::from_tensor(&x)?;
+    let x0 = model.forward_with(&rows, var.as_tensor(), &t, Ops::Differentiable)?;
+    let mut grow = Vec::with_capacity(rows.len());
+    for job in &gjobs {
+        let guidance = job
+            .guidance
+            .as_ref()
+            .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))?;
+        for _ in 0..job.rows {
+            grow.push(GuidedRow {
+                guidance,
+                rest: job.rig.rest(),
+            });
+        }
+    }
+    let energy = batch_energy(&x0, &grow, jmax, &device)?;
+    let grads = energy.backward()?;
+    let grad: Vec<f32> = match grads.get(var.as_tensor()) {
+        Some(g) => g.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+        None => vec![0.0; x.elem_count()],
+    };
+    let x0: Vec<f32> = x0.detach().flatten_all()?.to_vec1()?;
+
+    let mut out = Vec::with_capacity(gjobs.len());
+    let mut row0 = 0;
+    for job in &gjobs {
+        let n = job.rig.len();
+        let (_, c) = job
+            .current()
+            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
+        let g = job
+            .guidance
+            .as_ref()
+            .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))?;
+        let mut xhat = job.x.clone();
+        for r in 0..job.rows {
+            let base = (row0 + r) * jmax * 3;
+            let xs = &job.x[r * n * 3..(r + 1) * n * 3];
+            let (pred, gr) = (&x0[base..base + n * 3], &grad[base..base + n * 3]);
+            // Unguided update norm (mean part) and guidance displacement norm.
+            let step2: f32 = xs
+                .iter()
+                .zip(pred)
+                .map(|(&xv, &p)| (c.x0 * p + (c.x - 1.0) * xv).powi(2))
+                .sum();
+            let disp2: f32 = gr.iter().map(|v| (g.scale * v).powi(2)).sum();
+            let limit = g.max_ratio * step2.sqrt();
+            let disp = disp2.sqrt();
+            let k = if disp > limit && disp > 0.0 {
+                g.scale * limit / disp
+            } else {
+                g.scale
+            };
+            for (o, &gv) in xhat[r * n * 3..(r + 1) * n * 3].iter_mut().zip(gr) {
+                *o -= k * gv;
+            }
+        }
+        row0 += job.rows;
+        out.push(xhat);
+    }
+    Ok(out)
+}

@@ -1,0 +1,247 @@
+//! Energy guidance (DESIGN.md §4, paper "Sampling with sparse constraints").
+//!
+//! At every step of a guided plan, with x = Pᵗ:
+//!
+//! ```text
+//! g      = ∇ₓ E(f(x, t))            (through the network)
+//! P̂ᵗ     = x − clip(s·g)
+//! x_next = step(x, f(P̂ᵗ, t))          (paper: a_t Pᵗ + b_t f(P̂ᵗ) + σ_t z)
+//! ```
+//!
+//! `clip` follows Motion Modes: the guidance displacement of a row is rescaled so that its
+//! norm never exceeds `max_ratio` times the norm of that row's unguided update
+//! `step_mean(x, f(x)) − x`. Far from the data the network makes large moves and guidance
+//! may follow; near the end both shrink together, so guidance cannot throw a pose off the
+//! learned manifold in one step.
+//!
+//! E, per row, in the network's normalised offset space (x0 = offset / σ_P):
+//!
+//! ```text
+//! E = Σ_handles w_h · |x̂0[node_h] − target_h|²
+//!   + w_b · Σ_bones ((|p_i − p_j| − L_ij) / L_ij)²,   p = rest + σ_P · x̂0
+//! ```
+//!
+//! A pin is a handle whose target is the node's current offset.
+
+use candle_core::{Device, Tensor};
+
+use super::DiffusionError;
+
+/// Largest number of handles or bones accepted in one guidance spec.
+pub const MAX_TERMS: usize = 4096;
+
+/// One handle: drive `node`'s predicted x0 offset towards `target`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Handle {
+    /// Node index in the rig.
+    pub node: usize,
+    /// Target normalised offset (x0 space: (position − rest) / σ_P, normalised frame).
+    pub target: [f32; 3],
+    /// Weight (≥ 0).
+    pub weight: f32,
+}
+
+/// The optional bone-length term.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoneTerm {
+    /// Node pairs whose rest distance should be kept (usually (node, parent)).
+    pub pairs: Vec<(usize, usize)>,
+    /// Weight of the summed squared relative length errors.
+    pub weight: f32,
+    /// σ_P of the model, mapping x0 back to normalised positions.
+    pub sigma_p: f32,
+}
+
+/// A guidance specification for one job (applies to each of its rows).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Guidance {
+    /// Handle and pin targets.
+    pub handles: Vec<Handle>,
+    /// Optional bone-length preservation.
+    pub bones: Option<BoneTerm>,
+    /// s: the step along −∇E before clipping.
+    pub scale: f32,
+    /// Largest ratio of the guidance displacement's norm to the unguided update's norm.
+    pub max_ratio: f32,
+}
+
+impl Guidance {
+    /// Checks the spec against a rig of `n` nodes with the given rest positions.
+    pub fn validate(&self, rest: &[[f32; 3]]) -> Result<(), DiffusionError> {
+        let n = rest.len();
+        let bad = |field: &'static str, msg: String| Err(DiffusionError::Input { field, msg });
+        if self.handles.len() > MAX_TERMS {
+            return bad(
+                "guidance.handles",
+                format!("{} exceed {MAX_TERMS}", self.handles.len()),
+            );
+        }
+        for (i, h) in self.handles.iter().enumerate() {
+            if h.node >= n {
+                return bad(
+                    "guidance.handles",
+                    format!("handle {i}: node {} ≥ {n}", h.node),
+                );
+            }
+            if h.target.iter().any(|v| !v.is_finite()) {
+                return bad(
+                    "guidance.handles",
+                    format!("handle {i}: target is not finite"),
+                );
+            }
+            if !(h.weight.is_finite() && h.weight >= 0.0) {
+                return bad(
+                    "guidance.handles",
+                    format!("handle {i}: weight {}", h.weight),
+                );
+            }
+        }
+        if let Some(b) = &self.bones {
+            if b.pairs.len() > MAX_TERMS {
+                return bad(
+                    "guidance.bones",
+                    format!("{} pairs exceed {MAX_TERMS}", b.pairs.len()),
+                );
+            }
+            if !(b.weight.is_finite() && b.weight >= 0.0) {
+                return bad("guidance.bones.weight", format!("{}", b.weight));
+            }
+            if !(b.sigma_p.is_finite() && b.sigma_p > 0.0) {
+                return bad("guidance.bones.sigma_p", format!("{}", b.sigma_p));
+            }
+            for (k, &(i, j)) in b.pairs.iter().enumerate() {
+                let (Some(pi), Some(pj)) = (rest.get(i), rest.get(j)) else {
+                    return bad(
+                        "guidance.bones",
+                        format!("pair {k}: ({i}, {j}) out of 0..{n}"),
+                    );
+                };
+                if dist(pi, pj) <= 1e-9 {
+                    return bad("guidance.bones", format!("pair {k}: rest length is zero"));
+                }
+            }
+        }
+        if !(self.scale.is_finite() && self.scale >= 0.0) {
+            return bad(
+                "guidance.scale",
+                format!("{} must be finite and ≥ 0", self.scale),
+            );
+        }
+        if !(self.max_ratio.is_finite() && self.max_ratio > 0.0) {
+            return bad(
+                "guidance.max_ratio",
+                format!("{} must be finite and > 0", self.max_ratio),
+            );
+        }
+        Ok(())
+    }
+
+    /// E of one pose (`x0`: n×3 offsets) evaluated on the host; used by tests and callers
+    /// that report constraint error.
+    pub fn energy(&self, x0: &[f32], rest: &[[f32; 3]]) -> f32 {
+        let at = |i: usize| [x0[3 * i], x0[3 * i + 1], x0[3 * i + 2]];
+        let mut e = 0.0;
+        for h in &self.handles {
+            let p = at(h.node);
+            e += h.weight * (0..3).map(|k| (p[k] - h.target[k]).powi(2)).sum::<f32>();
+        }
+        if let Some(b) = &self.bones {
+            for &(i, j) in &b.pairs {
+                let l = dist(&rest[i], &rest[j]);
+                let (xi, xj) = (at(i), at(j));
+                let pi: [f32; 3] = std::array::from_fn(|k| rest[i][k] + b.sigma_p * xi[k]);
+                let pj: [f32; 3] = std::array::from_fn(|k| rest[j][k] + b.sigma_p * xj[k]);
+                e += b.weight * ((dist(&pi, &pj) - l) / l).powi(2);
+            }
+        }
+        e
+    }
+}
+
+fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// One guided row of a batch: its guidance and rest pose.
+pub(crate) struct GuidedRow<'a> {
+    pub guidance: &'a Guidance,
+    pub rest: &'a [[f32; 3]],
+}
+
+/// The summed energy of a guided batch, differentiable with respect to `x0`
+/// (`[B, Jmax, 3]`).
+pub(crate) fn batch_energy(
+    x0: &Tensor,
+    rows: &[GuidedRow<'_>],
+    jmax: usize,
+    device: &Device,
+) -> Result<Tensor, DiffusionError> {
+    let b = rows.len();
+    let mut w = vec![0f32; b * jmax * 3];
+    let mut tgt = vec![0f32; b * jmax * 3];
+    // Several handles on one node combine into their weighted mean target: same gradient.
+    for (r, row) in rows.iter().enumerate() {
+        let mut acc = vec![[0f32; 4]; jmax];
+        for h in &row.guidance.handles {
+            let a = &mut acc[h.node];
+            for k in 0..3 {
+                a[k] += h.weight * h.target[k];
+            }
+            a[3] += h.weight;
+        }
+        for (j, a) in acc.iter().enumerate() {
+            if a[3] > 0.0 {
+                for k in 0..3 {
+                    let p = (r * jmax + j) * 3 + k;
+                    w[p] = a[3];
+                    tgt[p] = a[k] / a[3];
+                }
+            }
+        }
+    }
+    let shape = (b, jmax, 3);
+    let w = Tensor::from_vec(w, shape, device)?;
+    let tgt = Tensor::from_vec(tgt, shape, device)?;
+    let mut energy = x0.sub(&tgt)?.sqr()?.mul(&w)?.sum_all()?;
+
+    let (mut ii, mut jj, mut rd, mut sig, mut len, mut wb) = (
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+    );
+    for (r, row) in rows.iter().enumerate() {
+        if let Some(bt) = &row.guidance.bones {
+            for &(i, j) in &bt.pairs {
+                let l = dist(&row.rest[i], &row.rest[j]);
+                ii.push((r * jmax + i) as u32);
+                jj.push((r * jmax + j) as u32);
+                rd.extend((0..3).map(|k| row.rest[i][k] - row.rest[j][k]));
+                sig.push(bt.sigma_p);
+                len.push(l);
+                wb.push(bt.weight);
+            }
+        }
+    }
+    if !ii.is_empty() {
+        let nb = ii.len();
+        let flat = x0.reshape((b * jmax, 3))?;
+        let xi = flat.index_select(&Tensor::from_vec(ii, nb, device)?, 0)?;
+        let xj = flat.index_select(&Tensor::from_vec(jj, nb, device)?, 0)?;
+        let d = xi
+            .sub(&xj)?
+            .broadcast_mul(&Tensor::from_vec(sig, (nb, 1), device)?)?
+            .add(&Tensor::from_vec(rd, (nb, 3), device)?)?;
+        let l = Tensor::from_vec(len, nb, device)?;
+        let cur = (d.sqr()?.sum(1)? + 1e-12)?.sqrt()?;
+        let rel = cur.sub(&l)?.div(&l)?;
+        let e_b = rel
+            .sqr()?
+            .mul(&Tensor::from_vec(wb, nb, device)?)?
+            .sum_all()?;
+        energy = (energy + e_b)?;
+    }
+    Ok(energy)
+}

@@ -1,0 +1,468 @@
+//! The pose denoiser f_θ(x_t; E, P, F, t) → x̂0 (DESIGN.md §3, paper §3.2).
+
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use super::NetError;
+use super::attention::{Block, Dims, RelTables};
+use super::config::DenoiserConfig;
+use super::layers::{LayerNorm, Linear, Ops};
+use super::relations::RigCondition;
+use crate::diffusion::Schedule;
+
+/// Additive logit for padded keys: far below any real logit, yet finite so that a fully
+/// padded query row (whose output is discarded) cannot produce NaN.
+const MASKED: f32 = -1e9;
+
+/// Everything about one rig that is constant over the denoising steps, computed once by
+/// [`Denoiser::prepare`]: the rig part of every input token and the relation tables.
+///
+/// Share it between requests and steps with an [`Arc`]; it is immutable.
+#[derive(Debug)]
+pub struct PreparedRig {
+    n: usize,
+    /// `[n, d]`: `(0 | e_P(P)) + e_F(F)`.
+    token: Tensor,
+    /// `[n, R, n]` query-side relation one-hots.
+    rel_query: Tensor,
+    /// `[n, R, n]` key-side relation one-hots.
+    rel_key: Tensor,
+    rest: Vec<[f32; 3]>,
+    parents: Vec<Option<usize>>,
+}
+
+impl PreparedRig {
+    /// Number of nodes.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Always false: a rig has at least one node.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Normalised rest positions (used by the bone-length guidance term).
+    pub fn rest(&self) -> &[[f32; 3]] {
+        &self.rest
+    }
+
+    /// Parent of every node.
+    pub fn parents(&self) -> &[Option<usize>] {
+        &self.parents
+    }
+
+    /// The device of the cached tensors.
+    pub fn device(&self) -> &Device {
+        self.token.device()
+    }
+
+    /// Bytes held by the cached tensors (for cache accounting).
+    pub fn tensor_bytes(&self) -> usize {
+        4 * (self.token.elem_count() + self.rel_query.elem_count() + self.rel_key.elem_count())
+    }
+}
+
+/// The pose denoiser. It predicts the clean normalised offsets x0 of every node.
+///
+/// Per node, the input token is `x_in = (e_x(c_in·x_t) | e_P(P)) + e_F(F) + e_t(t)`
+/// (`|` concatenates two halves of width d/2; e_t is a two-layer MLP on the sinusoidal
+/// embedding of t). L pre-norm transformer layers with skeletal attention
+/// ([`super::attention`]) follow, then a final layer norm and an MLP head to 3 values F.
+///
+/// With `precondition` on (default), the output is
+/// `x̂0 = c_skip(t)·x_t + c_out(t)·F`, with `c_skip = √ᾱ σ²/(ᾱσ² + 1 − ᾱ)`,
+/// `c_out = σ√(1−ᾱ)/√(ᾱσ² + 1 − ᾱ)` and `c_in = 1/√(ᾱσ² + 1 − ᾱ)` (σ = `sigma_data`):
+/// the Bayes-optimal linear estimate of x0 plus a unit-scale learned correction. At low
+/// noise the prediction is then close to x_t by construction, which keeps DDIM inversion
+/// well conditioned. With it off, `x̂0 = F`.
+///
+/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `time1`, `time2`,
+/// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`.
+#[derive(Clone, Debug)]
+pub struct Denoiser {
+    cfg: DenoiserConfig,
+    in_x: Linear,
+    in_p: Linear,
+    in_f: Option<Linear>,
+    time1: Linear,
+    time2: Linear,
+    layers: Vec<Block>,
+    final_ln: LayerNorm,
+    head1: Linear,
+    head2: Linear,
+    /// `[1, time_freqs]`.
+    freqs: Tensor,
+    /// `[H, 1, H, 1]` identity for the block-diagonal relation projections.
+    eye: Tensor,
+    schedule: Arc<Schedule>,
+    ops: Ops,
+    device: Device,
+}
+
+impl Denoiser {
+    /// Builds the network from `vb`: loads the weights from a safetensors-backed VarBuilder,
+    /// or creates freshly initialised variables from a `VarMap`-backed one (training).
+    ///
+    /// The forward pass starts in [`Ops::Differentiable`] mode (safe for training); weights
+    /// loaded through [`super::weights`] switch to [`Ops::Fused`].
+    pub fn new(vb: VarBuilder, cfg: &DenoiserConfig) -> Result<Self, NetError> {
+        cfg.validate()?;
+        let d = cfg.d_model;
+        let half = d / 2;
+        let r = cfg.relation_classes();
+        let device = vb.device().clone();
+        let in_f = if cfg.feature_dim > 0 {
+            Some(Linear::new(vb.pp("in_f"), cfg.feature_dim, d)?)
+        } else {
+            None
+        };
+        let layers = (0..cfg.layers)
+            .map(|l| Block::new(vb.pp("layers").pp(l), d, cfg.ffn, r, cfg.ln_eps))
+            .collect::<Result<Vec<_>, _>>()?;
+        let freqs: Vec<f32> = (0..cfg.time_freqs)
+            .map(|k| (-(10_000f64.ln()) * k as f64 / cfg.time_freqs as f64).exp() as f32)
+            .collect();
+        let h = cfg.heads;
+        let mut eye = vec![0f32; h * h];
+        for i in 0..h {
+            eye[i * h + i] = 1.0;
+        }
+        Ok(Self {
+            in_x: Linear::new(vb.pp("in_x"), 3, half)?,
+            in_p: Linear::new(vb.pp("in_p"), 3, d - half)?,
+            in_f,
+            time1: Linear::new(vb.pp("time1"), 2 * cfg.time_freqs, d)?,
+            time2: Linear::new(vb.pp("time2"), d, d)?,
+            layers,
+            final_ln: LayerNorm::new(vb.pp("final_ln"), d, cfg.ln_eps)?,
+            head1: Linear::new(vb.pp("head1"), d, d)?,
+            head2: Linear::new(vb.pp("head2"), d, 3)?,
+            freqs: Tensor::from_vec(freqs, (1, cfg.time_freqs), &device)?,
+            eye: Tensor::from_vec(eye, (h, 1, h, 1), &device)?,
+            schedule: Arc::new(Schedule::cosine(cfg.timesteps)?),
+            ops: Ops::Differentiable,
+            device,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &DenoiserConfig {
+        &self.cfg
+    }
+
+    /// The noise schedule the network is parametrised for. Samplers must use this one.
+    pub fn schedule(&self) -> &Arc<Schedule> {
+        &self.schedule
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The default [`Ops`] of [`Denoiser::forward`].
+    pub fn ops(&self) -> Ops {
+        self.ops
+    }
+
+    /// Sets the default [`Ops`] of [`Denoiser::forward`].
+    pub fn set_ops(&mut self, ops: Ops) {
+        self.ops = ops;
+    }
+
+    /// Computes the per-rig cache. Differentiable: under a `VarMap`, gradients flow from a
+    /// later forward into e_P and e_F through it, so a trainer may call this per batch.
+    pub fn prepare(&self, cond: &RigCondition) -> Result<PreparedRig, NetError> {
+        if cond.feature_dim() != self.cfg.feature_dim {
+            return Err(NetError::Input {
+                field: "features",
+                msg: format!(
+                    "rig has {} feature values per node, the model expects {}",
+                    cond.feature_dim(),
+                    self.cfg.feature_dim
+                ),
+            });
+        }
+        if cond.rest_tensor().device().location() != self.device.location() {
+            return Err(NetError::Input {
+                field: "device",
+                msg: "rig condition and model are on different devices".into(),
+            });
+        }
+        let n = cond.len();
+        let half = self.cfg.d_model / 2;
+        let p = self.in_p.forward(cond.rest_tensor())?;
+        let zeros = Tensor::zeros((n, half), DType::F32, &self.device)?;
+        let mut token = Tensor::cat(&[&zeros, &p], 1)?;
+        if let Some(in_f) = &self.in_f {
+            token = (token + in_f.forward(cond.features_tensor())?)?;
+        }
+        let (rel_query, rel_key) = cond.relation_tables(self.cfg.max_hops)?;
+        Ok(PreparedRig {
+            n,
+            token,
+            rel_query,
+            rel_key,
+            rest: cond.rest().to_vec(),
+            parents: cond.parents().to_vec(),
+        })
+    }
+
+    /// `(c_in, c_skip, c_out)` at timestep `t` (fractional t interpolates ᾱ linearly).
+    /// Without preconditioning: `(1, 0, 1)`.
+    pub fn precondition(&self, t: f32) -> Result<(f32, f32, f32), NetError> {
+        if !self.cfg.precondition {
+            return Ok((1.0, 0.0, 1.0));
+        }
+        let a = self.schedule.alpha_bar_frac(t)?;
+        let s2 = f64::from(self.cfg.sigma_data).powi(2);
+        let denom = a * s2 + (1.0 - a);
+        Ok((
+            (1.0 / denom.sqrt()) as f32,
+            (a.sqrt() * s2 / denom) as f32,
+            ((s2 * (1.0 - a)).sqrt() / denom.sqrt()) as f32,
+        ))
+    }
+
+    /// Predicts x0 for a batch with the default [`Ops`].
+    ///
+    /// - `rows`: the rig of every batch row (rows may differ in rig and size).
+    /// - `x_t`: `[B, Jmax, 3]` noisy normalised offsets; Jmax ≥ every row's node count;
+    ///   positions past a row's node count are padding.
+    /// - `t`: `[B]` per-row timesteps in `[0, T−1]`, f32 or u32.
+    ///
+    /// Returns `[B, Jmax, 3]`; padded positions are exactly 0. A row's result does not
+    /// depend on the other rows (up to float rounding in differently shaped products).
+    pub fn forward(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+    ) -> Result<Tensor, NetError> {
+        self.forward_with(rows, x_t, t, self.ops)
+    }
+
+    /// [`Denoiser::forward`] with an explicit [`Ops`] choice.
+    pub fn forward_with(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+        ops: Ops,
+    ) -> Result<Tensor, NetError> {
+        let (b, jmax) = self.check_inputs(rows, x_t, t)?;
+        let d = self.cfg.d_model;
+        let ts: Vec<f32> = t.to_dtype(DType::F32)?.to_vec1()?;
+        let mut c_in = Vec::with_capacity(b);
+        let mut c_skip = Vec::with_capacity(b);
+        let mut c_out = Vec::with_capacity(b);
+        for (i, &tv) in ts.iter().enumerate() {
+            let (ci, cs, co) = self.precondition(tv).map_err(|e| NetError::Input {
+                field: "t",
+                msg: format!("row {i}: {e}"),
+            })?;
+            c_in.push(ci);
+            c_skip.push(cs);
+            c_out.push(co);
+        }
+        let col = |v: Vec<f32>| Tensor::from_vec(v, (b, 1, 1), &self.device);
+        let (c_in, c_skip, c_out) = (col(c_in)?, col(c_skip)?, col(c_out)?);
+
+        // Timestep embedding [B, d].
+        let t_col = Tensor::from_vec(ts, (b, 1), &self.device)?;
+        let args = t_col.broadcast_mul(&self.freqs)?;
+        let sincos = Tensor::cat(&[args.sin()?, args.cos()?], 1)?;
+        let temb = self.time2.forward(&self.time1.forward(&sincos)?.silu()?)?;
+
+        // e_x writes the first half of the token: widen its weight with zero rows (kept
+        // inside the forward so the trainer's updated variables are always used).
+        let half = d / 2;
+        let zw = Tensor::zeros((d - half, 3), DType::F32, &self.device)?;
+        let zb = Tensor::zeros(d - half, DType::F32, &self.device)?;
+        let wx = Tensor::cat(&[self.in_x.weight(), &zw], 0)?;
+        let bx = Tensor::cat(&[self.in_x.bias(), &zb], 0)?;
+        let xin = x_t.broadcast_mul(&c_in)?.reshape((b * jmax, 3))?;
+        let ex = xin
+            .matmul(&wx.t()?)?
+            .broadcast_add(&bx)?
+            .reshape((b, jmax, d))?;
+
+        let runs = runs_of(rows);
+        let padded = rows.iter().any(|r| r.n < jmax);
+        let rig_tokens = self.rig_tokens(rows, &runs, jmax)?;
+        let h = ex
+            .broadcast_add(&rig_tokens)?
+            .broadcast_add(&temb.unsqueeze(1)?)?
+            .reshape((b * jmax, d))?;
+
+        let tables = relation_tables(rows, &runs, jmax)?;
+        let (key_mask, valid) = if padded {
+            let (m, v) = masks(rows, jmax, &self.device)?;
+            (Some(m), Some(v))
+        } else {
+            (None, None)
+        };
+        let dims = Dims {
+            batch: b,
+            joints: jmax,
+            heads: self.cfg.heads,
+            head_dim: d / self.cfg.heads,
+            relations: self.cfg.relation_classes(),
+        };
+        let mut h = h;
+        for layer in &self.layers {
+            h = layer.forward(&h, dims, &tables, key_mask.as_ref(), &self.eye, ops)?;
+        }
+        let h = self.final_ln.forward(&h, ops)?;
+        let f = self.head2.forward(&self.head1.forward(&h)?.gelu()?)?;
+        let f = f.reshape((b, jmax, 3))?;
+        let mut out = f.broadcast_mul(&c_out)?;
+        if self.cfg.precondition {
+            out = (out + x_t.broadcast_mul(&c_skip)?)?;
+        }
+        if let Some(v) = valid {
+            out = out.broadcast_mul(&v)?;
+        }
+        Ok(out)
+    }
+
+    fn check_inputs(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+    ) -> Result<(usize, usize), NetError> {
+        let input = |field: &'static str, msg: String| NetError::Input { field, msg };
+        if rows.is_empty() {
+            return Err(input("rows", "a batch needs at least one row".into()));
+        }
+        let (b, jmax, c) = x_t
+            .dims3()
+            .map_err(|_| input("x_t", format!("shape {:?} is not [B, Jmax, 3]", x_t.dims())))?;
+        if b != rows.len() || c != 3 {
+            return Err(input(
+                "x_t",
+                format!(
+                    "shape {:?} does not match {} rows × Jmax × 3",
+                    x_t.dims(),
+                    rows.len()
+                ),
+            ));
+        }
+        if x_t.dtype() != DType::F32 {
+            return Err(input("x_t", format!("dtype {:?} is not f32", x_t.dtype())));
+        }
+        if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.n > jmax) {
+            return Err(input(
+                "x_t",
+                format!("row {i} has {} nodes but Jmax is {jmax}", r.n),
+            ));
+        }
+        if t.dims() != [b] {
+            return Err(input("t", format!("shape {:?} is not [{b}]", t.dims())));
+        }
+        if !matches!(t.dtype(), DType::F32 | DType::U32) {
+            return Err(input(
+                "t",
+                format!("dtype {:?} is not f32 or u32", t.dtype()),
+            ));
+        }
+        Ok((b, jmax))
+    }
+
+    /// The rig part of every token, `[B or 1, Jmax, d]`.
+    fn rig_tokens(
+        &self,
+        rows: &[&PreparedRig],
+        runs: &[(usize, usize)],
+        jmax: usize,
+    ) -> Result<Tensor, NetError> {
+        let d = self.cfg.d_model;
+        if let [(start, _)] = runs {
+            let r = rows[*start];
+            return Ok(r.token.pad_with_zeros(0, 0, jmax - r.n)?.unsqueeze(0)?);
+        }
+        let parts = runs
+            .iter()
+            .map(|&(start, len)| {
+                let r = rows[start];
+                r.token
+                    .pad_with_zeros(0, 0, jmax - r.n)?
+                    .unsqueeze(0)?
+                    .broadcast_as((len, jmax, d))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Tensor::cat(&parts, 0)?)
+    }
+}
+
+/// Consecutive rows sharing one `PreparedRig` (by address): `(first row, count)`.
+fn runs_of(rows: &[&PreparedRig]) -> Vec<(usize, usize)> {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        match runs.last_mut() {
+            Some((s, len)) if std::ptr::eq(rows[*s], *r) => *len += 1,
+            _ => runs.push((i, 1)),
+        }
+    }
+    runs
+}
+
+fn relation_tables(
+    rows: &[&PreparedRig],
+    runs: &[(usize, usize)],
+    jmax: usize,
+) -> Result<RelTables, NetError> {
+    let pad = |t: &Tensor, n: usize| -> candle_core::Result<Tensor> {
+        t.pad_with_zeros(0, 0, jmax - n)?
+            .pad_with_zeros(2, 0, jmax - n)
+    };
+    if let [(start, _)] = runs {
+        let r = rows[*start];
+        return Ok(RelTables::Shared {
+            query: pad(&r.rel_query, r.n)?,
+            key: pad(&r.rel_key, r.n)?,
+        });
+    }
+    let mut q = Vec::with_capacity(rows.len());
+    let mut k = Vec::with_capacity(rows.len());
+    for &(start, len) in runs {
+        let r = rows[start];
+        let (pq, pk) = (
+            pad(&r.rel_query, r.n)?.unsqueeze(0)?,
+            pad(&r.rel_key, r.n)?.unsqueeze(0)?,
+        );
+        let shape = (len, pq.dim(1)?, pq.dim(2)?, pq.dim(3)?);
+        q.push(pq.broadcast_as(shape)?);
+        k.push(pk.broadcast_as(shape)?);
+    }
+    Ok(RelTables::Stacked {
+        query: Tensor::cat(&q, 0)?,
+        key: Tensor::cat(&k, 0)?,
+    })
+}
+
+/// `[B, 1, 1, Jmax]` additive key mask and `[B, Jmax, 1]` validity mask.
+fn masks(
+    rows: &[&PreparedRig],
+    jmax: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor), NetError> {
+    let b = rows.len();
+    let mut key = vec![0f32; b * jmax];
+    let mut valid = vec![1f32; b * jmax];
+    for (i, r) in rows.iter().enumerate() {
+        for j in r.n..jmax {
+            key[i * jmax + j] = MASKED;
+            valid[i * jmax + j] = 0.0;
+        }
+    }
+    Ok((
+        Tensor::from_vec(key, (b, 1, 1, jmax), device)?,
+        Tensor::from_vec(valid, (b, jmax, 1), device)?,
+    ))
+}

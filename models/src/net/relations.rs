@@ -1,0 +1,330 @@
+//! Rig conditioning: rest positions, node features and the pairwise topology relations that
+//! the graph attention consumes (AnyTop / GRPE: hop distance and edge type).
+
+use candle_core::{Device, Tensor};
+
+use super::NetError;
+use super::config::MAX_NODES;
+
+/// The topological relation of an ordered node pair (i, j), seen from i.
+///
+/// Precedence, first match wins:
+/// 1. [`EdgeType::SelfLoop`]: i = j.
+/// 2. [`EdgeType::Parent`]: j is i's parent.
+/// 3. [`EdgeType::Child`]: j is one of i's children.
+/// 4. [`EdgeType::Sibling`]: i and j share a parent.
+/// 5. [`EdgeType::EndEffector`]: j is a leaf (has no children) and none of the above holds.
+///    This is AnyTop's end-effector relation: every node gets to single out the extremities.
+/// 6. [`EdgeType::None`]: anything else.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum EdgeType {
+    /// The pair (i, i).
+    SelfLoop = 0,
+    /// j is the parent of i.
+    Parent = 1,
+    /// j is a child of i.
+    Child = 2,
+    /// i and j have the same parent.
+    Sibling = 3,
+    /// No closer relation.
+    None = 4,
+    /// j is a leaf not otherwise related to i.
+    EndEffector = 5,
+}
+
+impl EdgeType {
+    /// Number of edge types.
+    pub const COUNT: usize = 6;
+}
+
+/// Everything the denoiser needs to know about one rig, in normalised units, independent of
+/// the network's weights. Build it once per rig; [`super::Denoiser::prepare`] turns it into
+/// the network's per-rig cache.
+#[derive(Clone, Debug)]
+pub struct RigCondition {
+    n: usize,
+    feature_dim: usize,
+    rest: Vec<[f32; 3]>,
+    features: Vec<f32>,
+    parents: Vec<Option<usize>>,
+    /// Unclipped hop distances, row-major n×n; `u16::MAX` for nodes in different trees.
+    hops: Vec<u16>,
+    /// Edge types, row-major n×n.
+    edges: Vec<EdgeType>,
+    rest_t: Tensor,
+    features_t: Tensor,
+}
+
+impl RigCondition {
+    /// Builds the condition of one rig.
+    ///
+    /// - `rest`: the normalised rest position of every node.
+    /// - `features`: per node, its normalised feature vector (all of one length).
+    /// - `parents`: per node, the index of its parent node (a forest: no cycles).
+    ///
+    /// Errors name the field and index of the first bad value.
+    pub fn new(
+        rest: &[[f32; 3]],
+        features: &[Vec<f32>],
+        parents: &[Option<usize>],
+        device: &Device,
+    ) -> Result<Self, NetError> {
+        let n = rest.len();
+        let input = |field: &'static str, msg: String| NetError::Input { field, msg };
+        if n == 0 {
+            return Err(input("rest", "a rig needs at least one node".into()));
+        }
+        if n > MAX_NODES {
+            return Err(input(
+                "rest",
+                format!("{n} nodes exceed the limit of {MAX_NODES}"),
+            ));
+        }
+        if features.len() != n {
+            return Err(input(
+                "features",
+                format!("has {} rows for {n} nodes", features.len()),
+            ));
+        }
+        if parents.len() != n {
+            return Err(input(
+                "parents",
+                format!("has {} entries for {n} nodes", parents.len()),
+            ));
+        }
+        if let Some(i) = rest.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(input(
+                "rest",
+                format!("node {i} has a non-finite coordinate"),
+            ));
+        }
+        let feature_dim = features.first().map_or(0, Vec::len);
+        let mut flat = Vec::with_capacity(n * feature_dim);
+        for (i, f) in features.iter().enumerate() {
+            if f.len() != feature_dim {
+                return Err(input(
+                    "features",
+                    format!("node {i} has {} values, node 0 has {feature_dim}", f.len()),
+                ));
+            }
+            if let Some(k) = f.iter().position(|v| !v.is_finite()) {
+                return Err(input(
+                    "features",
+                    format!("node {i} value {k} is not finite"),
+                ));
+            }
+            flat.extend_from_slice(f);
+        }
+        let children = children_of(parents)?;
+        let hops = hop_distances(parents, &children);
+        let edges = edge_types(parents, &children);
+        let rest_flat: Vec<f32> = rest.iter().flatten().copied().collect();
+        let rest_t = Tensor::from_vec(rest_flat, (n, 3), device)?;
+        let features_t = Tensor::from_vec(flat.clone(), (n, feature_dim), device)?;
+        Ok(Self {
+            n,
+            feature_dim,
+            rest: rest.to_vec(),
+            features: flat,
+            parents: parents.to_vec(),
+            hops,
+            edges,
+            rest_t,
+            features_t,
+        })
+    }
+
+    /// A copy whose features are zeroed (the normalised mean) for every node with
+    /// `keep[i] == false`: the trainer's feature dropout.
+    pub fn with_features_kept(&self, keep: &[bool]) -> Result<Self, NetError> {
+        if keep.len() != self.n {
+            return Err(NetError::Input {
+                field: "keep",
+                msg: format!("has {} entries for {} nodes", keep.len(), self.n),
+            });
+        }
+        let mut out = self.clone();
+        for (i, k) in keep.iter().enumerate() {
+            if !k {
+                let row = i * self.feature_dim..(i + 1) * self.feature_dim;
+                if let Some(s) = out.features.get_mut(row) {
+                    s.fill(0.0);
+                }
+            }
+        }
+        out.features_t = Tensor::from_vec(
+            out.features.clone(),
+            (self.n, self.feature_dim),
+            self.rest_t.device(),
+        )?;
+        Ok(out)
+    }
+
+    /// Number of nodes.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Always false: a condition has at least one node.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Feature length.
+    pub fn feature_dim(&self) -> usize {
+        self.feature_dim
+    }
+
+    /// Normalised rest positions.
+    pub fn rest(&self) -> &[[f32; 3]] {
+        &self.rest
+    }
+
+    /// Parent of every node.
+    pub fn parents(&self) -> &[Option<usize>] {
+        &self.parents
+    }
+
+    /// Rest positions as an `[n, 3]` tensor.
+    pub fn rest_tensor(&self) -> &Tensor {
+        &self.rest_t
+    }
+
+    /// Features as an `[n, feature_dim]` tensor.
+    pub fn features_tensor(&self) -> &Tensor {
+        &self.features_t
+    }
+
+    /// Hop distance of (i, j), clipped at `max_hops` (nodes in different trees get
+    /// `max_hops`). `None` when an index is out of range.
+    pub fn hop(&self, i: usize, j: usize, max_hops: usize) -> Option<usize> {
+        self.index(i, j)
+            .and_then(|k| self.hops.get(k))
+            .map(|&h| usize::from(h).min(max_hops))
+    }
+
+    /// Edge type of (i, j). `None` when an index is out of range.
+    pub fn edge(&self, i: usize, j: usize) -> Option<EdgeType> {
+        self.index(i, j).and_then(|k| self.edges.get(k)).copied()
+    }
+
+    fn index(&self, i: usize, j: usize) -> Option<usize> {
+        (i < self.n && j < self.n).then_some(i * self.n + j)
+    }
+
+    /// The relation one-hot tables for the attention, each `[n, R, n]` with
+    /// R = `max_hops + 1 + 6` classes (hop one-hot, then edge-type one-hot; every pair has
+    /// exactly two ones):
+    /// - `query[i, r, j]` = 1 when pair (i, j) has class r (used as a batch over i);
+    /// - `key[j, r, i]`   = 1 when pair (i, j) has class r (used as a batch over j).
+    pub fn relation_tables(&self, max_hops: usize) -> Result<(Tensor, Tensor), NetError> {
+        let n = self.n;
+        let r = max_hops + 1 + EdgeType::COUNT;
+        let mut q = vec![0f32; n * r * n];
+        let mut k = vec![0f32; n * r * n];
+        for i in 0..n {
+            for j in 0..n {
+                let p = i * n + j;
+                let classes = [
+                    usize::from(self.hops[p]).min(max_hops),
+                    max_hops + 1 + self.edges[p] as usize,
+                ];
+                for c in classes {
+                    q[(i * r + c) * n + j] = 1.0;
+                    k[(j * r + c) * n + i] = 1.0;
+                }
+            }
+        }
+        let device = self.rest_t.device();
+        Ok((
+            Tensor::from_vec(q, (n, r, n), device)?,
+            Tensor::from_vec(k, (n, r, n), device)?,
+        ))
+    }
+}
+
+/// Children lists; checks that parents index existing nodes and form a forest.
+fn children_of(parents: &[Option<usize>]) -> Result<Vec<Vec<usize>>, NetError> {
+    let n = parents.len();
+    let mut children = vec![Vec::new(); n];
+    for (i, p) in parents.iter().enumerate() {
+        if let Some(p) = *p {
+            if p >= n {
+                return Err(NetError::Input {
+                    field: "parents",
+                    msg: format!("node {i} has parent {p}, but there are only {n} nodes"),
+                });
+            }
+            if p == i {
+                return Err(NetError::Input {
+                    field: "parents",
+                    msg: format!("node {i} is its own parent"),
+                });
+            }
+            children[p].push(i);
+        }
+    }
+    // Walk up from every node; a walk longer than n means a cycle.
+    for start in 0..n {
+        let mut cur = start;
+        let mut steps = 0;
+        while let Some(p) = parents[cur] {
+            cur = p;
+            steps += 1;
+            if steps > n {
+                return Err(NetError::Input {
+                    field: "parents",
+                    msg: format!("node {start} lies on a parent cycle"),
+                });
+            }
+        }
+    }
+    Ok(children)
+}
+
+/// All-pairs hop distances over the undirected skeleton by one BFS per node: O(n²).
+fn hop_distances(parents: &[Option<usize>], children: &[Vec<usize>]) -> Vec<u16> {
+    let n = parents.len();
+    let mut out = vec![u16::MAX; n * n];
+    let mut queue = std::collections::VecDeque::with_capacity(n);
+    for s in 0..n {
+        let row = &mut out[s * n..(s + 1) * n];
+        row[s] = 0;
+        queue.clear();
+        queue.push_back(s);
+        while let Some(u) = queue.pop_front() {
+            let next = row[u].saturating_add(1);
+            for &v in parents[u].iter().chain(&children[u]) {
+                if row[v] == u16::MAX {
+                    row[v] = next;
+                    queue.push_back(v);
+                }
+            }
+        }
+    }
+    out
+}
+
+fn edge_types(parents: &[Option<usize>], children: &[Vec<usize>]) -> Vec<EdgeType> {
+    let n = parents.len();
+    let mut out = vec![EdgeType::None; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            out[i * n + j] = if i == j {
+                EdgeType::SelfLoop
+            } else if parents[i] == Some(j) {
+                EdgeType::Parent
+            } else if parents[j] == Some(i) {
+                EdgeType::Child
+            } else if parents[i].is_some() && parents[i] == parents[j] {
+                EdgeType::Sibling
+            } else if children[j].is_empty() {
+                EdgeType::EndEffector
+            } else {
+                EdgeType::None
+            };
+        }
+    }
+    out
+}

@@ -1,0 +1,342 @@
+//! Denoiser: relations, shapes, masking, fused vs differentiable ops, gradients, weights I/O.
+
+mod net_common;
+
+use candle_core::{D, DType, Device, IndexOp, Tensor};
+use models::net::{
+    Denoiser, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition, weights,
+};
+use net_common::{max_abs_diff, random_model, random_rig, small_config};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn batch(rows: &[&PreparedRig], jmax: usize, seed: u64) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v: Vec<f32> = (0..rows.len() * jmax * 3)
+        .map(|_| rng.random_range(-1.5f32..1.5))
+        .collect();
+    // Zero the padding, as the engine does.
+    for (b, r) in rows.iter().enumerate() {
+        for j in r.len()..jmax {
+            v[(b * jmax + j) * 3..][..3].fill(0.0);
+        }
+    }
+    let x = Tensor::from_vec(v, (rows.len(), jmax, 3), &dev).unwrap();
+    let t: Vec<f32> = (0..rows.len())
+        .map(|i| ((i * 37 + 11) % 100) as f32)
+        .collect();
+    (x, Tensor::from_vec(t, rows.len(), &dev).unwrap())
+}
+
+#[test]
+fn relations_follow_the_documented_rules() {
+    // 0 ─ 1 ─ 2 ─ 3 ─ 4 ─ 5 ─ 6 (a chain), and 7 a second child of 0.
+    let parents = [
+        None,
+        Some(0),
+        Some(1),
+        Some(2),
+        Some(3),
+        Some(4),
+        Some(5),
+        Some(0),
+    ];
+    let rest = vec![[0.0f32; 3]; 8];
+    let feats = vec![vec![]; 8];
+    let c = RigCondition::new(&rest, &feats, &parents, &Device::Cpu).unwrap();
+    assert_eq!(c.hop(0, 6, 5), Some(5), "6 hops clip to 5");
+    assert_eq!(c.hop(0, 6, 10), Some(6));
+    assert_eq!(c.hop(7, 1, 5), Some(2));
+    assert_eq!(c.hop(3, 3, 5), Some(0));
+    assert_eq!(c.edge(2, 2), Some(EdgeType::SelfLoop));
+    assert_eq!(c.edge(2, 1), Some(EdgeType::Parent));
+    assert_eq!(c.edge(1, 2), Some(EdgeType::Child));
+    assert_eq!(c.edge(1, 7), Some(EdgeType::Sibling));
+    assert_eq!(c.edge(2, 6), Some(EdgeType::EndEffector), "6 is a leaf");
+    assert_eq!(c.edge(2, 4), Some(EdgeType::None));
+    assert_eq!(
+        c.edge(0, 7),
+        Some(EdgeType::Child),
+        "a leaf child stays a child"
+    );
+    assert_eq!(c.edge(8, 0), None);
+    // Two ones per pair in the tables.
+    let (q, k) = c.relation_tables(5).unwrap();
+    assert_eq!(q.dims(), &[8, 12, 8]);
+    let sums: Vec<f32> = q.sum(1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!(sums.iter().all(|&s| s == 2.0));
+    let qv = q.i((2, .., 6)).unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(qv[4], 1.0, "hop 4");
+    assert_eq!(qv[6 + EdgeType::EndEffector as usize], 1.0);
+    // key[j, r, i] = query[i, r, j]
+    let kt = k.permute((2, 1, 0)).unwrap();
+    let d = (kt - &q)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(d, 0.0);
+}
+
+#[test]
+fn rig_condition_rejects_bad_input() {
+    let dev = Device::Cpu;
+    let rest = vec![[0.0f32; 3]; 3];
+    let f = vec![vec![0.0f32; 2]; 3];
+    let err = |r: Result<RigCondition, NetError>| r.unwrap_err().to_string();
+    assert!(err(RigCondition::new(&rest, &f, &[None, Some(5), None], &dev)).contains("parent 5"));
+    assert!(
+        err(RigCondition::new(
+            &rest,
+            &f,
+            &[Some(2), Some(0), Some(1)],
+            &dev
+        ))
+        .contains("cycle")
+    );
+    assert!(err(RigCondition::new(&rest, &f, &[None, Some(1), None], &dev)).contains("own parent"));
+    assert!(err(RigCondition::new(&rest, &f[..2], &[None, None, None], &dev)).contains("features"));
+    let mut bad = rest.clone();
+    bad[1][2] = f32::NAN;
+    assert!(err(RigCondition::new(&bad, &f, &[None, None, None], &dev)).contains("node 1"));
+    let ragged = vec![vec![0.0f32; 2], vec![0.0; 3], vec![0.0; 2]];
+    assert!(err(RigCondition::new(&rest, &ragged, &[None, None, None], &dev)).contains("node 1"));
+    assert!(err(RigCondition::new(&[], &[], &[], &dev)).contains("at least one"));
+}
+
+#[test]
+fn forward_shapes_padding_and_input_errors() {
+    let cfg = small_config();
+    let (model, _vm) = random_model(&cfg, 1);
+    let a = model.prepare(&random_rig(5, cfg.feature_dim, 2)).unwrap();
+    let b = model.prepare(&random_rig(9, cfg.feature_dim, 3)).unwrap();
+    let rows = [&a, &b, &a];
+    let (x, t) = batch(&rows, 9, 4);
+    let y = model.forward(&rows, &x, &t).unwrap();
+    assert_eq!(y.dims(), &[3, 9, 3]);
+    let pad = y.i((0, 5.., ..)).unwrap().abs().unwrap().sum_all().unwrap();
+    assert_eq!(
+        pad.to_scalar::<f32>().unwrap(),
+        0.0,
+        "padded positions are 0"
+    );
+    let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(v.iter().all(|x| x.is_finite()));
+
+    let bad_t = Tensor::from_vec(vec![0f32, 100.0, 3.0], 3, &Device::Cpu).unwrap();
+    let e = model.forward(&rows, &x, &bad_t).unwrap_err().to_string();
+    assert!(e.contains("row 1"), "{e}");
+    let short = x.narrow(1, 0, 8).unwrap();
+    assert!(
+        model
+            .forward(&rows, &short, &t)
+            .unwrap_err()
+            .to_string()
+            .contains("row 1 has 9")
+    );
+    let bad_rig = model.prepare(&random_rig(4, cfg.feature_dim + 1, 5));
+    assert!(bad_rig.unwrap_err().to_string().contains("feature"));
+}
+
+#[test]
+fn fused_and_differentiable_ops_agree() {
+    let cfg = small_config();
+    let (model, _vm) = random_model(&cfg, 7);
+    let a = model.prepare(&random_rig(6, cfg.feature_dim, 8)).unwrap();
+    let b = model.prepare(&random_rig(11, cfg.feature_dim, 9)).unwrap();
+    for rows in [vec![&a, &a], vec![&a, &b, &b]] {
+        let (x, t) = batch(&rows, 11, 10);
+        let f = model.forward_with(&rows, &x, &t, Ops::Fused).unwrap();
+        let d = model
+            .forward_with(&rows, &x, &t, Ops::Differentiable)
+            .unwrap();
+        let f: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
+        let d: Vec<f32> = d.flatten_all().unwrap().to_vec1().unwrap();
+        let diff = max_abs_diff(&f, &d);
+        assert!(diff < 1e-4, "fused vs differentiable differ by {diff}");
+    }
+}
+
+#[test]
+fn padding_does_not_change_a_rows_output() {
+    let cfg = small_config();
+    let (model, _vm) = random_model(&cfg, 11);
+    let small = model.prepare(&random_rig(7, cfg.feature_dim, 12)).unwrap();
+    let big = model.prepare(&random_rig(20, cfg.feature_dim, 13)).unwrap();
+    let (x1, t1) = batch(&[&small], 7, 14);
+    let alone: Vec<f32> = model
+        .forward(&[&small], &x1, &t1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    // Same row padded to 20 next to the big rig.
+    let (xb, _) = batch(&[&big], 20, 15);
+    let x1p = x1.pad_with_zeros(1, 0, 13).unwrap();
+    let x = Tensor::cat(&[&x1p, &xb], 0).unwrap();
+    let t = Tensor::cat(&[&t1, &Tensor::new(&[40f32], &Device::Cpu).unwrap()], 0).unwrap();
+    let both = model.forward(&[&small, &big], &x, &t).unwrap();
+    let mixed: Vec<f32> = both
+        .i((0, ..7, ..))
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let diff = max_abs_diff(&alone, &mixed);
+    assert!(diff < 1e-5, "padding changed the output by {diff}");
+    // And the relation bias matters: a different topology with the same everything else
+    // changes the output (the check above is not trivially satisfied).
+    let mut rest: Vec<[f32; 3]> = Vec::new();
+    let c = random_rig(7, cfg.feature_dim, 12);
+    rest.extend_from_slice(c.rest());
+    let feats: Vec<Vec<f32>> = (0..7)
+        .map(|i| c.features_tensor().i(i).unwrap().to_vec1().unwrap())
+        .collect();
+    let chain: Vec<Option<usize>> = (0..7usize).map(|i| i.checked_sub(1)).collect();
+    let other = model
+        .prepare(&RigCondition::new(&rest, &feats, &chain, &Device::Cpu).unwrap())
+        .unwrap();
+    let y2: Vec<f32> = model
+        .forward(&[&other], &x1, &t1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(max_abs_diff(&alone, &y2) > 1e-3, "topology has no effect");
+}
+
+#[test]
+fn every_variable_gets_a_gradient() {
+    let cfg = small_config();
+    let (model, varmap) = random_model(&cfg, 21);
+    let ca = random_rig(6, cfg.feature_dim, 22);
+    let cb = random_rig(10, cfg.feature_dim, 23);
+    // The trainer re-prepares per batch so gradients reach e_P and e_F.
+    let a = model.prepare(&ca).unwrap();
+    let b = model.prepare(&cb).unwrap();
+    let rows = [&a, &b];
+    let (x, t) = batch(&rows, 10, 24);
+    let (target, _) = batch(&rows, 10, 25);
+    let y = model.forward(&rows, &x, &t).unwrap();
+    let loss = (y - target).unwrap().sqr().unwrap().mean_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    assert_eq!(
+        data.values().map(|v| v.elem_count()).sum::<usize>(),
+        cfg.parameter_count(),
+        "parameter_count matches the variables"
+    );
+    let mut missing = Vec::new();
+    for (name, var) in data.iter() {
+        let ok = grads.get(var.as_tensor()).is_some_and(|g| {
+            g.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        });
+        if !ok {
+            missing.push(name.clone());
+        }
+    }
+    missing.sort();
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+}
+
+#[test]
+fn fused_ops_stop_gradients_which_is_why_training_must_not_use_them() {
+    // Documents the candle pitfall: with Ops::Fused the qkv weights get no gradient.
+    let cfg = small_config();
+    let (model, varmap) = random_model(&cfg, 31);
+    let a = model.prepare(&random_rig(5, cfg.feature_dim, 32)).unwrap();
+    let (x, t) = batch(&[&a], 5, 33);
+    let y = model.forward_with(&[&a], &x, &t, Ops::Fused).unwrap();
+    let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    let qkv = data.get("layers.0.qkv.weight").unwrap();
+    assert!(grads.get(qkv.as_tensor()).is_none());
+}
+
+#[test]
+fn weights_round_trip_through_dir_and_bytes() {
+    let cfg = small_config();
+    let (model, varmap) = random_model(&cfg, 41);
+    let mut meta = ModelMeta::untrained(cfg.feature_dim);
+    meta.sigma_p = 0.042;
+    meta.feature_mean[3] = 0.5;
+    let dir = tempfile::tempdir().unwrap();
+    weights::save(&varmap, &cfg, &meta, dir.path()).unwrap();
+    let loaded = weights::load_dir(dir.path(), &Device::Cpu).unwrap();
+    assert_eq!(loaded.card.meta, meta);
+    assert_eq!(loaded.card.config, cfg);
+    assert_eq!(loaded.model.ops(), Ops::Fused);
+    let bytes = std::fs::read(dir.path().join(weights::WEIGHTS_FILE)).unwrap();
+    let from_bytes = weights::load_bytes(&bytes, None, &Device::Cpu).unwrap();
+    assert_eq!(from_bytes.card.meta.sigma_p, 0.042);
+
+    let cond = random_rig(8, cfg.feature_dim, 42);
+    let run = |m: &Denoiser| -> Vec<f32> {
+        let p = m.prepare(&cond).unwrap();
+        let (x, t) = batch(&[&p], 8, 43);
+        m.forward_with(&[&p], &x, &t, Ops::Differentiable)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let orig = run(&model);
+    assert_eq!(orig, run(&loaded.model), "load_dir reproduces the outputs");
+    assert_eq!(
+        orig,
+        run(&from_bytes.model),
+        "load_bytes reproduces the outputs"
+    );
+
+    // A card that does not match the tensors is rejected.
+    let mut other = cfg.clone();
+    other.ffn = 48;
+    let card = weights::ModelCard {
+        config: other,
+        meta,
+    };
+    let json = serde_json::to_vec(&card).unwrap();
+    let e = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap_err();
+    assert!(e.to_string().contains("config needs"), "{e}");
+    assert!(weights::load_bytes(b"not safetensors", None, &Device::Cpu).is_err());
+}
+
+#[test]
+fn feature_dropout_changes_only_through_features() {
+    let cfg = small_config();
+    let (model, _vm) = random_model(&cfg, 51);
+    let c = random_rig(6, cfg.feature_dim, 52);
+    let dropped = c
+        .with_features_kept(&[true, false, true, true, false, true])
+        .unwrap();
+    let row1: Vec<f32> = dropped.features_tensor().i(1).unwrap().to_vec1().unwrap();
+    assert!(row1.iter().all(|&v| v == 0.0));
+    let a = model.prepare(&c).unwrap();
+    let b = model.prepare(&dropped).unwrap();
+    let (x, t) = batch(&[&a], 6, 53);
+    let ya = model.forward(&[&a], &x, &t).unwrap();
+    let yb = model.forward(&[&b], &x, &t).unwrap();
+    let d = (ya - yb)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_keepdim(D::Minus1)
+        .unwrap();
+    assert!(d.max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    assert!(c.with_features_kept(&[true]).is_err());
+    let _ = DType::F32;
+}
