@@ -93,8 +93,8 @@ enum Command {
     /// Write a procedural example rig (skinned, animated) as GLB.
     ExampleRig {
         /// Creature.
-        #[arg(long, value_enum, default_value_t = CreatureArg::Biped)]
-        creature: CreatureArg,
+        #[arg(long, default_value = "biped", value_parser = parse_creature)]
+        creature: Creature,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -106,23 +106,12 @@ enum Command {
     LoadTest(LoadTestArgs),
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum CreatureArg {
-    Quadruped,
-    Biped,
-    Snake,
-    Centipede,
-}
-
-impl From<CreatureArg> for Creature {
-    fn from(c: CreatureArg) -> Creature {
-        match c {
-            CreatureArg::Quadruped => Creature::Quadruped,
-            CreatureArg::Biped => Creature::Biped,
-            CreatureArg::Snake => Creature::Snake,
-            CreatureArg::Centipede => Creature::Centipede,
-        }
-    }
+/// Parses a creature by its [`Creature::name`].
+fn parse_creature(s: &str) -> Result<Creature, String> {
+    Creature::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = Creature::ALL.iter().map(|c| c.name()).collect();
+        format!("unknown creature `{s}` ({})", names.join(", "))
+    })
 }
 
 #[derive(Debug, Args)]
@@ -299,6 +288,11 @@ struct LoadTestArgs {
 enum ReportFormat {
     Text,
     Json,
+}
+
+fn example_rig(creature: Creature, seed: u64) -> Result<Vec<u8>, CliError> {
+    procedural::glb(creature, seed)
+        .map_err(|e| CliError::Usage(format!("building the {} rig: {e}", creature.name())))
 }
 
 fn read(path: &Path) -> Result<Vec<u8>, CliError> {
@@ -533,7 +527,7 @@ pub async fn run(cli: Cli) -> Result<i32, CliError> {
             seed,
             out,
         } => {
-            write(&out, &procedural::glb(creature.into(), seed))?;
+            write(&out, &example_rig(creature, seed)?)?;
         }
         Command::Sample(a) => {
             let client = connect(conn).await?;
@@ -650,7 +644,7 @@ pub async fn run(cli: Cli) -> Result<i32, CliError> {
 async fn load_test(client: &Client, a: LoadTestArgs) -> Result<i32, CliError> {
     let bytes = match &a.rig {
         Some(p) => read(p)?,
-        None => procedural::glb(Creature::Biped, 0),
+        None => example_rig(Creature::Biped, 0)?,
     };
     let info = client.upload_glb(bytes).await?;
     let mix = loadtest::parse_mix(&a.mix).map_err(CliError::Usage)?;

@@ -1,7 +1,7 @@
 //! Conversions between the service's messages and the Pose JSON of DESIGN.md §2
 //! ([`models::pose_json::PoseJson`], the one definition every tool shares).
 
-use models::pose_json::{PoseJson, PoseJsonJoint};
+use models::pose_json::{PoseJoint, PoseJson};
 
 use crate::{ClientError, pb};
 
@@ -11,7 +11,7 @@ pub fn to_pose_json(info: &pb::RigInfo, poses: &[pb::PoseOutput]) -> PoseJson {
         joints: info
             .joints
             .iter()
-            .map(|j| PoseJsonJoint {
+            .map(|j| PoseJoint {
                 node: j.node as usize,
                 name: j.name.clone(),
                 parent: j.parent_node.map(|p| p as usize),

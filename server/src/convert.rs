@@ -6,7 +6,8 @@ mod structured;
 use std::sync::Arc;
 
 use glam::{Quat, Vec3};
-use models::pose_space::{Handle, ModelMeta, PoseOrLatent, SamplerSpec};
+use models::net::ModelMeta;
+use models::pose_space::{Handle, PoseOrLatent, SamplerSpec};
 use models::rig::{Rig, Trs};
 
 use crate::output::PoseOutputs;
@@ -126,8 +127,13 @@ pub fn edit(
             "empty: give at least one handle",
         ));
     }
-    check_max("handles", msg.handles.len(), limits.max_handles, "handles")?;
-    check_max("pins", msg.pins.len(), limits.max_joints, "pins")?;
+    // The model counts handles and pins together.
+    check_max(
+        "handles",
+        msg.handles.len() + msg.pins.len(),
+        limits.max_handles,
+        "handles and pins",
+    )?;
     let handles = msg
         .handles
         .iter()
@@ -136,11 +142,11 @@ pub fn edit(
             let field = format!("handles[{i}]");
             let weight = match h.weight {
                 None => 1.0,
-                Some(w) if w.is_finite() && w >= 0.0 => w,
+                Some(w) if w.is_finite() && w > 0.0 => w,
                 Some(w) => {
                     return Err(RequestError::invalid(
                         format!("{field}.weight"),
-                        format!("{w} is not a finite non-negative number"),
+                        format!("{w} is not a finite positive number"),
                     ));
                 }
             };
@@ -494,7 +500,8 @@ pub fn service_info(meta: &ModelMeta, limits: &Limits, defaults: &Defaults) -> p
         model: Some(pb::ModelInfo {
             name: meta.name.clone(),
             version: meta.version.clone(),
-            diffusion_steps: u32_of(meta.diffusion_steps),
+            // The schedule's T, which is also the step limit.
+            diffusion_steps: u32_of(limits.max_steps),
             sigma_p: meta.sigma_p,
             train_steps: meta.train_steps,
         }),

@@ -96,7 +96,16 @@ pub fn render(
                 raw
             }
         });
-        let vertices = spec.vertices.then(|| skin_vertices(rig, &solved.world));
+        let vertices = if spec.vertices {
+            Some(
+                skin_vertices(rig, &solved.world).map_err(|e| OutputError::Solve {
+                    index,
+                    reason: format!("skinning: {e}"),
+                })?,
+            )
+        } else {
+            None
+        };
         if spec.glb {
             all_locals.push(solved.locals.clone());
         }

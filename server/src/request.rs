@@ -83,10 +83,10 @@ impl Limits {
             max_nodes: model.max_nodes,
             max_joints: config.max_joints,
             max_vertices: config.max_vertices,
-            // Interpolation decodes every frame as one batch row, like a sample.
-            max_frames: model.max_count,
-            max_handles: config.max_joints,
-            max_invert_poses: model.max_count,
+            max_frames: model.max_frames,
+            // The model counts handles and pins together.
+            max_handles: model.max_handles,
+            max_invert_poses: model.max_poses,
             max_message_bytes: config.max_message_bytes,
             max_deadline: config.max_deadline,
             max_in_flight: config.max_in_flight,
@@ -344,15 +344,23 @@ pub struct InterpolateReq {
 }
 
 impl InterpolateReq {
-    /// Checks pose endpoints against the rig and builds the model job (the model checks latent
-    /// lengths, whose layout it owns).
+    /// Checks the endpoints against the rig and builds the model job.
     pub fn bind(&self, rig: &Rig) -> Result<JobRequest, RequestError> {
-        for (field, end) in [
-            ("from.pose.positions", &self.from),
-            ("to.pose.positions", &self.to),
-        ] {
-            if let PoseOrLatent::Pose(p) = end {
-                check_pose_len(field, p, rig)?;
+        for (field, end) in [("from", &self.from), ("to", &self.to)] {
+            match end {
+                PoseOrLatent::Pose(p) => {
+                    check_pose_len(&format!("{field}.pose.positions"), p, rig)?
+                }
+                PoseOrLatent::Latent(z) => {
+                    // A latent holds 3 values per model node (JobOutput::Latents).
+                    let want = rig.nodes.len() * 3;
+                    if z.len() != want {
+                        return Err(RequestError::invalid(
+                            format!("{field}.latent.values"),
+                            format!("has {} values; this rig's latents have {want}", z.len()),
+                        ));
+                    }
+                }
             }
         }
         Ok(JobRequest::Interpolate {

@@ -6,7 +6,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use futures::Stream;
-use models::pose_space::{JobOutput, JobRequest, ModelMeta};
+use models::net::ModelMeta;
+use models::pose_space::{JobOutput, JobRequest};
 use models::rig::Rig;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tonic::{Request, Response, Status};

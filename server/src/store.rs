@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use models::pose_space::PreparedPoseRig;
 use models::rig::Rig;
 use models::rig::import::{ImportOptions, import_rig};
+use models::rig::kinematics::validate_rig;
 
 use crate::metrics::Metrics;
 use crate::request::{Limits, RequestError};
@@ -200,7 +201,7 @@ impl RigStore {
     async fn admit(&self, id: String, rig: Rig) -> Result<Arc<StoredRig>, StoreError> {
         let rig = Arc::new(rig);
         let prepared = self.worker.prepare(rig.clone()).await?;
-        let bytes = rig_bytes(&rig);
+        let bytes = rig_bytes(&rig) + prepared.approx_bytes();
         let stored = Arc::new(StoredRig {
             id: id.clone(),
             rig,
@@ -259,7 +260,13 @@ fn import_checked(
     limits: &Limits,
 ) -> Result<Rig, RequestError> {
     let name = if name.is_empty() { "rig" } else { name };
-    let rig = import_rig(bytes, name, &ImportOptions::default())
+    let opts = ImportOptions {
+        max_vertices: limits.max_vertices,
+        // Clips are training data: serving never reads them, and they are not in the id.
+        load_clips: false,
+        ..ImportOptions::default()
+    };
+    let rig = import_rig(bytes, name, &opts)
         .map_err(|e| RequestError::invalid(field, format!("not a usable glTF rig: {e}")))?;
     check_rig(field, &rig, limits)?;
     Ok(rig)
@@ -267,6 +274,7 @@ fn import_checked(
 
 /// Limits every rig must meet, whatever its source.
 pub fn check_rig(field: &str, rig: &Rig, limits: &Limits) -> Result<(), RequestError> {
+    validate_rig(rig).map_err(|e| RequestError::invalid(field, e.to_string()))?;
     if rig.joints.len() > limits.max_joints {
         return Err(RequestError::invalid(
             field,
@@ -374,7 +382,7 @@ fn enforce_disk_limit(dir: &Path, keep: &Path, limit: u64) -> std::io::Result<()
     Ok(())
 }
 
-/// A rough resident size of a rig: what the LRU bound counts.
+/// A rough resident size of a rig (without the model's per-rig cache, which reports its own).
 fn rig_bytes(rig: &Rig) -> usize {
     let joints = rig
         .joints
@@ -393,9 +401,7 @@ fn rig_bytes(rig: &Rig) -> usize {
         .map(|c| c.frames.iter().map(|f| f.len() * 12).sum::<usize>())
         .sum::<usize>();
     let source = rig.source_glb.as_ref().map_or(0, |b| b.len());
-    // The model's per-rig cache holds a few feature and relation tables per node pair.
-    let prepared = rig.nodes.len() * rig.nodes.len() * 64 + rig.nodes.len() * 2048;
-    joints + mesh + clips + source + prepared + std::mem::size_of::<Rig>()
+    joints + mesh + clips + source + std::mem::size_of::<Rig>()
 }
 
 async fn blocking<T: Send + 'static>(

@@ -225,7 +225,7 @@ impl ModelThread {
         while !job.is_done() {
             guarded(|| self.space.step(&mut [&mut job]))?;
         }
-        match job.into_output() {
+        match guarded(|| self.space.finish(job))? {
             JobOutput::Poses { poses } if !poses.is_empty() => Ok(start.elapsed()),
             other => Err(WorkerError::Model(ModelError::Internal(format!(
                 "warmup sample returned no poses: {other:?}"
@@ -406,7 +406,8 @@ impl ModelThread {
                 .observe(inference.as_secs_f64());
             let queued = r.admitted.duration_since(r.queued.enqueued);
             let Queued { job, reply, .. } = r.queued;
-            let result = guarded(|| Ok(job.into_output())).map(|output| JobDone {
+            let space = &self.space;
+            let result = guarded(|| space.finish(job)).map(|output| JobDone {
                 output,
                 queued,
                 inference,

@@ -308,14 +308,7 @@ mod tests {
     use models::pose_space::ModelLimits;
 
     fn limits() -> Limits {
-        Limits::new(
-            &Config::for_tests(),
-            &ModelLimits {
-                max_count: 64,
-                max_steps: 100,
-                max_nodes: 64,
-            },
-        )
+        Limits::new(&Config::for_tests(), &ModelLimits::default())
     }
 
     fn node(name: &str, parent: Option<u32>, p: [f32; 3]) -> pb::StructuredNode {

@@ -53,12 +53,12 @@ pub async fn wait_serving(client: &Client) {
 
 /// The procedural biped as GLB.
 pub fn biped() -> Vec<u8> {
-    procedural::glb(Creature::Biped, 0)
+    procedural::glb(Creature::Biped, 0).expect("biped GLB")
 }
 
 /// The procedural snake as GLB.
 pub fn snake() -> Vec<u8> {
-    procedural::glb(Creature::Snake, 1)
+    procedural::glb(Creature::Snake, 1).expect("snake GLB")
 }
 
 /// A Sample request by rig id.
