@@ -126,3 +126,102 @@ pub fn render(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use models::rig::import::{ImportOptions, import_rig};
+    use models::rig::procedural::{Creature, build};
+
+    fn spec(
+        positions: bool,
+        bone_exact: bool,
+        local_trs: bool,
+        vertices: bool,
+        glb: bool,
+    ) -> OutputSpec {
+        OutputSpec {
+            positions,
+            bone_exact,
+            local_trs,
+            vertices,
+            glb,
+            fps: 30.0,
+        }
+    }
+
+    /// A pose with every joint pushed off its rest position (bones stretched), so the
+    /// bone-length-exact solve has something to fix.
+    fn stretched(rig: &Rig) -> Vec<Vec3> {
+        rig.joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| j.rest_position() * 1.1 + Vec3::new(0.01 * i as f32, 0.0, 0.0))
+            .collect()
+    }
+
+    #[test]
+    fn raw_positions_pass_through_untouched() {
+        let rig = build(Creature::Biped, 0).rig;
+        let pose = stretched(&rig);
+        let out = render(
+            &rig,
+            vec![pose.clone()],
+            &spec(true, false, false, false, false),
+            "t",
+        )
+        .unwrap();
+        assert_eq!(out.poses[0].positions.as_ref().unwrap(), &pose);
+        assert!(out.poses[0].local.is_none() && out.glb.is_none());
+    }
+
+    #[test]
+    fn bone_exact_outputs_keep_rest_bone_lengths() {
+        let rig = build(Creature::Quadruped, 3).rig;
+        let pose = stretched(&rig);
+        let out = render(&rig, vec![pose], &spec(true, true, true, true, true), "t").unwrap();
+        let p = &out.poses[0];
+        let positions = p.positions.as_ref().unwrap();
+        for (i, j) in rig.joints.iter().enumerate() {
+            let Some(parent) = j.parent else { continue };
+            let rest = j
+                .rest_position()
+                .distance(rig.joints[parent].rest_position());
+            let posed = positions[i].distance(positions[parent]);
+            assert!(
+                (posed - rest).abs() <= 1e-4 * rest.max(1.0),
+                "bone {i}: {posed} vs {rest}"
+            );
+        }
+        assert_eq!(p.local.as_ref().unwrap().len(), rig.joints.len());
+        let nv = rig.mesh.as_ref().unwrap().positions.len();
+        assert_eq!(p.vertices.as_ref().unwrap().len(), nv);
+        // The GLB is a rig with the same skeleton and one keyframe per pose.
+        let glb = out.glb.unwrap();
+        let back = import_rig(&glb, "back", &ImportOptions::default()).unwrap();
+        assert_eq!(back.joints.len(), rig.joints.len());
+    }
+
+    #[test]
+    fn wrong_pose_sizes_are_reported() {
+        let rig = build(Creature::Snake, 1).rig;
+        let e = render(
+            &rig,
+            vec![vec![Vec3::ZERO; 2]],
+            &spec(true, false, false, false, false),
+            "t",
+        )
+        .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                OutputError::PoseSize {
+                    index: 0,
+                    got: 2,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+    }
+}

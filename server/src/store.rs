@@ -411,3 +411,120 @@ async fn blocking<T: Send + 'static>(
         .await
         .map_err(|e| StoreError::Task(e.to_string()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use models::pose_space::ModelLimits;
+    use models::rig::procedural::{Creature, glb};
+
+    fn limits() -> Limits {
+        Limits::new(&Config::for_tests(), &ModelLimits::default())
+    }
+
+    /// A tiny deterministic generator (xorshift) so the corpus is reproducible.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n.max(1) as u64) as usize
+        }
+    }
+
+    /// Mutated and truncated GLBs never panic the import path: each is a rig or an
+    /// INVALID_ARGUMENT naming the field.
+    #[test]
+    fn malformed_glbs_are_refused_without_panicking() {
+        let good = glb(Creature::Biped, 0).unwrap();
+        assert!(import_checked("glb", &good, "", &limits()).is_ok());
+        let mut rng = Rng(0x5eed);
+        let (mut ok, mut refused) = (0, 0);
+        for case in 0..300 {
+            let mut b = good.clone();
+            match case % 3 {
+                0 => b.truncate(rng.below(good.len())),
+                1 => {
+                    for _ in 0..1 + rng.below(16) {
+                        let i = rng.below(b.len());
+                        b[i] = rng.next() as u8;
+                    }
+                }
+                _ => {
+                    // Inside the JSON chunk, where the structure lives.
+                    let json_len = u32::from_le_bytes([b[12], b[13], b[14], b[15]]) as usize;
+                    for _ in 0..1 + rng.below(6) {
+                        let i = 20 + rng.below(json_len);
+                        b[i] = b"0123456789[]{}\",:-e."[rng.below(20)];
+                    }
+                }
+            }
+            let r = std::panic::catch_unwind(|| import_checked("glb", &b, "", &limits()));
+            match r {
+                Ok(Ok(_)) => ok += 1,
+                Ok(Err(RequestError::Invalid { field, reason })) => {
+                    assert_eq!(field, "glb");
+                    assert!(!reason.is_empty());
+                    refused += 1;
+                }
+                Ok(Err(e)) => panic!("case {case}: unexpected error {e}"),
+                Err(_) => panic!("case {case}: the importer panicked"),
+            }
+        }
+        assert!(refused > 100, "{ok} imported, {refused} refused");
+    }
+
+    #[test]
+    fn disk_limit_evicts_the_oldest_files() {
+        let dir = tempfile::tempdir().unwrap();
+        for (i, name) in ["a.glb", "b.rig.json", "c.glb"].iter().enumerate() {
+            std::fs::write(dir.path().join(name), vec![0u8; 100]).unwrap();
+            // Distinct modification times, oldest first.
+            let t =
+                std::time::SystemTime::UNIX_EPOCH + std::time::Duration::from_secs(1000 + i as u64);
+            let f = std::fs::File::options()
+                .write(true)
+                .open(dir.path().join(name))
+                .unwrap();
+            f.set_modified(t).unwrap();
+        }
+        std::fs::write(dir.path().join("notes.txt"), vec![0u8; 1000]).unwrap();
+        enforce_disk_limit(dir.path(), &dir.path().join("a.glb"), 200).unwrap();
+        let left: Vec<bool> = ["a.glb", "b.rig.json", "c.glb", "notes.txt"]
+            .iter()
+            .map(|n| dir.path().join(n).exists())
+            .collect();
+        // `a` is kept (just written), `b` is the oldest other file and goes.
+        assert_eq!(left, [true, false, true, true]);
+    }
+
+    #[test]
+    fn persisted_rigs_must_still_hash_to_their_id() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = glb(Creature::Snake, 2).unwrap();
+        let rig = import_checked("glb", &good, "", &limits()).unwrap();
+        let id = rig.content_id();
+        persist(
+            dir.path(),
+            &id,
+            Payload::Glb(Arc::from(good.clone())),
+            u64::MAX,
+        )
+        .unwrap();
+        let path = dir.path().join(format!("{id}.glb"));
+        let back = load_persisted(&path, true, &id, &limits()).unwrap();
+        assert_eq!(back.content_id(), id);
+        // Another rig under this id is refused.
+        let other = glb(Creature::Biped, 2).unwrap();
+        std::fs::write(&path, &other).unwrap();
+        assert!(matches!(
+            load_persisted(&path, true, &id, &limits()),
+            Err(StoreError::Corrupt { .. })
+        ));
+    }
+}

@@ -293,3 +293,45 @@ async fn shutdown_drains_in_flight_requests() {
         client::Client::connect(client::ConnectOptions::new(format!("http://{addr}"))).await;
     assert!(again.is_err(), "no new connections after shutdown");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_serves_with_the_configured_certificate() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("cert");
+    let (cert_pem, key_pem) = (ck.cert.pem(), ck.signing_key.serialize_pem());
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    std::fs::write(&cert, &cert_pem).expect("write cert");
+    std::fs::write(&key, &key_pem).expect("write key");
+    let mut cfg = config();
+    cfg.tls_cert = Some(cert);
+    cfg.tls_key = Some(key);
+    let handle = server::run::start(cfg).await.expect("start with TLS");
+
+    let mut opts = client::ConnectOptions::new(format!("https://127.0.0.1:{}", handle.addr.port()));
+    opts.tls = Some(client::TlsOptions {
+        ca_pem: Some(cert_pem.into_bytes()),
+        domain: Some("localhost".into()),
+    });
+    let tls = client::Client::connect(opts)
+        .await
+        .expect("TLS client connects");
+    wait_serving(&tls).await;
+    let info = tls.upload_glb(biped()).await.expect("upload over TLS");
+    tls.sample(sample_req(&info.rig_id, 1, 0, 2))
+        .await
+        .expect("sample over TLS");
+
+    // A plaintext client cannot talk to the TLS port.
+    let plain = client::Client::connect(client::ConnectOptions::new(format!(
+        "http://{}",
+        handle.addr
+    )))
+    .await;
+    if let Ok(plain) = plain {
+        assert!(
+            plain.info().await.is_err(),
+            "plaintext call on a TLS port must fail"
+        );
+    }
+    handle.shutdown().await.expect("shutdown");
+}

@@ -426,4 +426,29 @@ mod tests {
             "structured.mesh.weights[1].weights[0]: inf is not a finite non-negative number"
         );
     }
+
+    /// A structured copy of a procedural skeleton passes the kinematics invariants, and the
+    /// bone-length-exact solve of its rest pose is its rest pose.
+    #[test]
+    fn structured_skeleton_is_a_valid_rig() {
+        let src = models::rig::procedural::build(models::rig::procedural::Creature::Biped, 0).rig;
+        let s = pb::StructuredRig {
+            nodes: src
+                .joints
+                .iter()
+                .map(|j| {
+                    let p = j.rest_position();
+                    node(&j.name, j.parent.map(|p| p as u32), [p.x, p.y, p.z])
+                })
+                .collect(),
+            mesh: None,
+        };
+        let rig = structured_rig("structured", &s, "r", &limits()).unwrap();
+        models::rig::kinematics::validate_rig(&rig).unwrap();
+        let rest = rig.node_rest_positions();
+        let solved = models::rig::kinematics::solve_pose(&rig, &rest).unwrap();
+        for (a, b) in solved.positions.iter().zip(rig.joint_rest_positions()) {
+            assert!(a.distance(b) < 1e-4, "{a} vs {b}");
+        }
+    }
 }
