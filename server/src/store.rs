@@ -141,7 +141,22 @@ impl RigStore {
         };
         let id_owned = id.to_string();
         let limits = self.limits.clone();
-        let rig = blocking(move || load_persisted(&path, is_glb, &id_owned, &limits)).await??;
+        let file = path.clone();
+        let rig = match blocking(move || load_persisted(&path, is_glb, &id_owned, &limits)).await? {
+            Ok(rig) => rig,
+            Err(e @ StoreError::Corrupt { .. }) => {
+                // A damaged file is as good as no file: drop it and let the client re-upload.
+                tracing::warn!(error = %e, file = %file.display(), "dropping unreadable persisted rig");
+                let _ = std::fs::remove_file(&file);
+                self.metrics.cache.with_label_values(&["miss"]).inc();
+                return Err(RequestError::RigNotFound {
+                    field: field.to_string(),
+                    id: id.to_string(),
+                }
+                .into());
+            }
+            Err(e) => return Err(e),
+        };
         self.metrics.cache.with_label_values(&["disk_hit"]).inc();
         let stored = self.admit(id.to_string(), rig).await?;
         Ok((stored, Found::Disk))
@@ -347,7 +362,10 @@ fn persist(dir: &Path, id: &str, payload: Payload, disk_limit: u64) -> Result<()
         move |source| StoreError::Io { path, source }
     };
     // Write then rename, so a crash never leaves a half-written rig under its final name.
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    // Unique per write: two uploads of the same rig may persist at the same time.
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.{}.{n}.tmp", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
     std::fs::rename(&tmp, &path).map_err(io(&path))?;
     enforce_disk_limit(dir, &path, disk_limit).map_err(io(dir))
