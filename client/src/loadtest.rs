@@ -414,13 +414,7 @@ fn schedule(mix: &[(Rpc, u32)]) -> Vec<Rpc> {
 }
 
 fn rss_of(pid: u32, key: &str) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = s.lines().find(|l| l.starts_with(key))?;
-    line.split_whitespace()
-        .nth(1)?
-        .parse::<u64>()
-        .ok()
-        .map(|kb| kb * 1024)
+    server::metrics::proc_status_bytes(Some(pid), key)
 }
 
 impl LoadTest {

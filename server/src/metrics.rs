@@ -157,18 +157,24 @@ impl Metrics {
     }
 }
 
-/// (VmRSS, VmHWM) of this process in bytes, from /proc/self/status.
+/// (VmRSS, VmHWM) of this process in bytes.
 fn process_memory() -> Option<(i64, i64)> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let kb = |key: &str| -> Option<i64> {
-        let line = status.lines().find(|l| l.starts_with(key))?;
-        line.split_whitespace()
-            .nth(1)?
-            .parse::<i64>()
-            .ok()
-            .map(|v| v * 1024)
+    let rss = proc_status_bytes(None, "VmRSS:")?;
+    let hwm = proc_status_bytes(None, "VmHWM:")?;
+    Some((rss as i64, hwm as i64))
+}
+
+/// A memory field (`VmRSS:`, `VmHWM:`, ...) of `/proc/<pid>/status` in bytes (Linux); `None`
+/// for this process. `None` where the file or field is missing.
+pub fn proc_status_bytes(pid: Option<u32>, key: &str) -> Option<u64> {
+    let path = match pid {
+        Some(p) => format!("/proc/{p}/status"),
+        None => "/proc/self/status".to_string(),
     };
-    Some((kb("VmRSS:")?, kb("VmHWM:")?))
+    let status = std::fs::read_to_string(path).ok()?;
+    let line = status.lines().find(|l| l.starts_with(key))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// Serves `GET /metrics` on `listener` until `shutdown` resolves.

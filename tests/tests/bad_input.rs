@@ -195,25 +195,7 @@ async fn bad_inputs_name_their_field() {
 
     // Skinned vertices of a skeleton-only rig.
     let bones = client
-        .upload_structured(pb::StructuredRig {
-            nodes: vec![
-                pb::StructuredNode {
-                    name: "a".into(),
-                    parent: None,
-                    rest_position: Some(pb::Vec3::default()),
-                },
-                pb::StructuredNode {
-                    name: "b".into(),
-                    parent: Some(0),
-                    rest_position: Some(pb::Vec3 {
-                        x: 0.0,
-                        y: 1.0,
-                        z: 0.0,
-                    }),
-                },
-            ],
-            mesh: None,
-        })
+        .upload_structured(two_bones())
         .await
         .expect("skeleton");
     let mut r = sample_req(&bones.rig_id, 1, 0, 2);
@@ -227,18 +209,7 @@ async fn bad_inputs_name_their_field() {
     // Structured rig with a cycle.
     let e = client
         .upload_structured(pb::StructuredRig {
-            nodes: vec![
-                pb::StructuredNode {
-                    name: "a".into(),
-                    parent: Some(1),
-                    rest_position: Some(pb::Vec3::default()),
-                },
-                pb::StructuredNode {
-                    name: "b".into(),
-                    parent: Some(0),
-                    rest_position: Some(pb::Vec3::default()),
-                },
-            ],
+            nodes: vec![bone("a", Some(1), [0.0; 3]), bone("b", Some(0), [0.0; 3])],
             mesh: None,
         })
         .await

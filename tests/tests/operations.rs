@@ -33,14 +33,10 @@ async fn deadlines_stop_work_between_steps() {
     assert_eq!(code(&e), Code::DeadlineExceeded, "{e}");
     assert!(t.elapsed() < Duration::from_secs(5));
     // The model thread itself gave the job up (not just the transport).
-    let start = Instant::now();
-    while server.metrics.deadline_exceeded.get() + server.metrics.cancelled.get() == 0 {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "the job kept running"
-        );
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    wait_until("the model thread gives the job up", 10, || {
+        server.metrics.deadline_exceeded.get() + server.metrics.cancelled.get() > 0
+    })
+    .await;
     // And the server is free for the next request right away.
     client
         .sample(sample_req(&info.rig_id, 1, 0, 2))
@@ -57,23 +53,15 @@ async fn cancelled_requests_leave_the_batch() {
     let c = client.clone();
     let call = tokio::spawn(async move { c.sample(req).await });
     // Let it reach the model thread, then drop it (the client cancels the HTTP/2 stream).
-    let start = Instant::now();
-    while server.metrics.batch_rows.get_sample_count() == 0 {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "the job never started"
-        );
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
+    wait_until("the job starts", 10, || {
+        server.metrics.batch_rows.get_sample_count() > 0
+    })
+    .await;
     call.abort();
-    let start = Instant::now();
-    while server.metrics.cancelled.get() == 0 {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "the cancelled job kept running"
-        );
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    wait_until("the model thread drops the cancelled job", 10, || {
+        server.metrics.cancelled.get() > 0
+    })
+    .await;
     let steps_then = server.metrics.step_seconds.get_sample_count();
     tokio::time::sleep(Duration::from_millis(200)).await;
     assert_eq!(
@@ -127,25 +115,7 @@ async fn restart_keeps_persisted_rigs() {
     let (first, client) = start(cfg.clone()).await;
     let glb_rig = client.upload_glb(biped()).await.expect("upload glb");
     let structured = client
-        .upload_structured(pb::StructuredRig {
-            nodes: vec![
-                pb::StructuredNode {
-                    name: "root".into(),
-                    parent: None,
-                    rest_position: Some(pb::Vec3::default()),
-                },
-                pb::StructuredNode {
-                    name: "tip".into(),
-                    parent: Some(0),
-                    rest_position: Some(pb::Vec3 {
-                        x: 1.0,
-                        y: 0.0,
-                        z: 0.0,
-                    }),
-                },
-            ],
-            mesh: None,
-        })
+        .upload_structured(two_bones())
         .await
         .expect("upload structured");
     let before = client
@@ -273,14 +243,10 @@ async fn shutdown_drains_in_flight_requests() {
     req.sampler = pb::Sampler::Ddim as i32;
     let c = client.clone();
     let call = tokio::spawn(async move { c.sample(req).await });
-    let start = Instant::now();
-    while server.metrics.batch_rows.get_sample_count() == 0 {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "the job never started"
-        );
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    wait_until("the job starts", 10, || {
+        server.metrics.batch_rows.get_sample_count() > 0
+    })
+    .await;
     let addr = server.addr;
     server.shutdown().await.expect("shutdown");
     let done = call

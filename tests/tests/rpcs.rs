@@ -293,29 +293,7 @@ async fn structured_rig_uploads_and_samples() {
     assert_eq!(s.poses[0].vertices.len(), info.vertex_count as usize * 3);
 
     // Skeleton only: every node is a model node.
-    let bones = pb::StructuredRig {
-        nodes: vec![
-            pb::StructuredNode {
-                name: "root".into(),
-                parent: None,
-                rest_position: Some(pb::Vec3 {
-                    x: 0.0,
-                    y: 1.0,
-                    z: 0.0,
-                }),
-            },
-            pb::StructuredNode {
-                name: "tip".into(),
-                parent: Some(0),
-                rest_position: Some(pb::Vec3 {
-                    x: 0.0,
-                    y: 2.0,
-                    z: 0.0,
-                }),
-            },
-        ],
-        mesh: None,
-    };
+    let bones = two_bones();
     let info = client
         .upload_structured(bones)
         .await

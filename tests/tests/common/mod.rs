@@ -125,3 +125,39 @@ pub fn message(e: &client::ClientError) -> String {
         other => panic!("expected a status, got {other}"),
     }
 }
+
+/// A structured node.
+pub fn bone(name: &str, parent: Option<u32>, p: [f32; 3]) -> pb::StructuredNode {
+    pb::StructuredNode {
+        name: name.into(),
+        parent,
+        rest_position: Some(pb::Vec3 {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+        }),
+    }
+}
+
+/// A skeleton-only structured rig: a root and one child bone.
+pub fn two_bones() -> pb::StructuredRig {
+    pb::StructuredRig {
+        nodes: vec![
+            bone("root", None, [0.0, 0.0, 0.0]),
+            bone("tip", Some(0), [0.0, 1.0, 0.0]),
+        ],
+        mesh: None,
+    }
+}
+
+/// Polls `cond` every few milliseconds until it holds; fails the test after `secs` seconds.
+pub async fn wait_until(what: &str, secs: u64, cond: impl Fn() -> bool) {
+    let start = std::time::Instant::now();
+    while !cond() {
+        assert!(
+            start.elapsed() < Duration::from_secs(secs),
+            "timed out: {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
