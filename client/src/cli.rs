@@ -175,7 +175,8 @@ struct SampleArgs {
 struct EditArgs {
     #[command(flatten)]
     rig: RigArg,
-    /// A handle `JOINT=x,y,z` or `JOINT=x,y,z@weight`; JOINT is a joint index or name.
+    /// A handle `JOINT=x,y,z` (target) or `JOINT+=dx,dy,dz` (offset from rest), optionally
+    /// `@weight`; JOINT is a joint index or name.
     #[arg(long = "handle", required = true)]
     handles: Vec<String>,
     /// A pinned joint (index or name).
@@ -412,13 +413,19 @@ fn joint(info: &pb::RigInfo, s: &str) -> Result<u32, CliError> {
 }
 
 /// Parses `JOINT=x,y,z[@weight]`.
+/// Parses `JOINT=x,y,z[@weight]` (absolute target) or `JOINT+=dx,dy,dz[@weight]` (offset from
+/// the joint's rest position).
 fn handle(info: &pb::RigInfo, s: &str) -> Result<pb::Handle, CliError> {
     let bad = || {
         CliError::Usage(format!(
-            "--handle `{s}`: expected JOINT=x,y,z or JOINT=x,y,z@weight"
+            "--handle `{s}`: expected JOINT=x,y,z or JOINT+=dx,dy,dz, optionally @weight"
         ))
     };
     let (j, rest) = s.split_once('=').ok_or_else(bad)?;
+    let (j, relative) = match j.strip_suffix('+') {
+        Some(j) => (j, true),
+        None => (j, false),
+    };
     let (xyz, weight) = match rest.split_once('@') {
         Some((xyz, w)) => (xyz, Some(w.trim().parse::<f32>().map_err(|_| bad())?)),
         None => (rest, None),
@@ -429,9 +436,22 @@ fn handle(info: &pb::RigInfo, s: &str) -> Result<pb::Handle, CliError> {
         .collect::<Result<_, _>>()
         .map_err(|_| bad())?;
     let [x, y, z] = v[..] else { return Err(bad()) };
+    let joint = joint(info, j.trim())?;
+    let base = if relative {
+        info.joints
+            .get(joint as usize)
+            .and_then(|j| j.rest_position)
+            .ok_or_else(|| CliError::Usage(format!("--handle `{s}`: no joint {joint}")))?
+    } else {
+        pb::Vec3::default()
+    };
     Ok(pb::Handle {
-        joint: joint(info, j.trim())?,
-        target: Some(pb::Vec3 { x, y, z }),
+        joint,
+        target: Some(pb::Vec3 {
+            x: base.x + x,
+            y: base.y + y,
+            z: base.z + z,
+        }),
         weight,
     })
 }
@@ -708,6 +728,11 @@ mod tests {
                 pb::JointInfo {
                     name: "Head".into(),
                     node: 3,
+                    rest_position: Some(pb::Vec3 {
+                        x: 1.0,
+                        y: 2.0,
+                        z: 0.0,
+                    }),
                     ..Default::default()
                 },
             ],
@@ -724,6 +749,17 @@ mod tests {
         assert_eq!(handle(&info(), "0=1,2,3").unwrap().joint, 0);
         assert!(handle(&info(), "Tail=1,2,3").is_err());
         assert!(handle(&info(), "Head=1,2").is_err());
+        let r = handle(&info(), "Head+=0,0.5,0").unwrap().target.unwrap();
+        assert_eq!((r.x, r.y, r.z), (1.0, 2.5, 0.0));
+    }
+
+    /// The committed example rig of the README quickstart imports.
+    #[test]
+    fn example_asset_is_a_rig() {
+        let bytes = include_bytes!("../assets/biped.glb");
+        let opts = models::rig::import::ImportOptions::default();
+        let rig = models::rig::import::import_rig(bytes, "biped", &opts).unwrap();
+        assert!(rig.joints.iter().any(|j| j.name == "hand_L"));
     }
 
     #[test]
