@@ -10,5 +10,6 @@ pub mod eval;
 pub mod features;
 pub mod net;
 pub mod pose_json;
+pub mod pose_space;
 pub mod rig;
 pub mod train;

@@ -253,7 +253,7 @@ impl PreparedPoseRig {
     }
 
     /// World positions of every joint from x0 rows (`rows × nodes × 3`).
-    fn poses_of(&self, x0: &[f32], sigma_p: f32) -> Vec<Vec<Vec3>> {
+    fn poses_of(&self, x0: &[f32], sigma_p: f32) -> Result<Vec<Vec<Vec3>>, ModelError> {
         let n = self.nodes();
         x0.chunks_exact(n * 3)
             .map(|row| {
@@ -267,6 +267,7 @@ impl PreparedPoseRig {
                     })
                     .collect();
                 joint_positions_from_nodes(&self.rig, &nodes)
+                    .map_err(|e| ModelError::Internal(format!("pose out of the network: {e}")))
             })
             .collect()
     }
@@ -773,7 +774,7 @@ impl PoseSpace {
             .job
             .into_output()
             .ok_or_else(|| ModelError::Internal("job has no output".into()))?;
-        let poses = rig.poses_of(&out, sigma);
+        let poses = rig.poses_of(&out, sigma)?;
         Ok(match job.finish {
             Finish::Poses => JobOutput::Poses { poses },
             Finish::Latents {

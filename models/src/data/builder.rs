@@ -154,10 +154,15 @@ fn clip_offsets(
                     .collect()
             })
             .collect();
-        if let Some(r) = root {
-            remove_root_horizontal_motion(&mut frames, r, norm.rest[r]);
+        // Frames all have one entry per node, so neither call can fail; a clip that somehow
+        // did is dropped rather than trained on.
+        if let Some(r) = root
+            && remove_root_horizontal_motion(&mut frames, r, norm.rest[r]).is_err()
+        {
+            continue;
         }
-        if frames.is_empty() || (opts.filter_static && is_static_clip(&frames)) {
+        let is_static = is_static_clip(&frames).unwrap_or(true);
+        if frames.is_empty() || (opts.filter_static && is_static) {
             report.clips_static += usize::from(!frames.is_empty());
             continue;
         }
@@ -191,7 +196,10 @@ pub fn build_dataset(
     };
     let import_opts = ImportOptions {
         fps: opts.fps,
-        ..ImportOptions::dataset()
+        // Draco-compressed meshes cannot be decoded here; their skeletons and clips are still
+        // good training data.
+        skeleton_only_if_mesh_undecodable: true,
+        ..ImportOptions::default()
     };
     let mut rigs = Vec::new();
     for entry in entries {

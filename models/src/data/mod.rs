@@ -2,12 +2,12 @@
 //! compact on-disk cache, augmentation and family-balanced batching.
 
 pub mod augment;
-// `builder` joins once rig import and normalisation land on main.
-// pub mod builder;
+pub mod builder;
 pub mod manifest;
 pub mod split;
-// pub mod store;
+pub mod store;
 
+pub use builder::{BuildOptions, BuildReport, Dataset, RigRecord, build_dataset};
 pub use manifest::{ManifestEntry, read_manifest};
 
 /// Errors of the data layer.
@@ -37,4 +37,32 @@ pub enum DataError {
         /// What is wrong.
         reason: String,
     },
+}
+
+/// Loads the dataset for `rigs_dir` from the cache in `cache_dir`, building (and caching) it
+/// when the cache is missing, stale, or `rebuild` is set. The cache key covers the manifest's
+/// bytes and the build options.
+pub fn load_or_build(
+    rigs_dir: &std::path::Path,
+    cache_dir: &std::path::Path,
+    opts: &BuildOptions,
+    rebuild: bool,
+) -> Result<Dataset, DataError> {
+    use sha2::Digest;
+    let manifest_path = rigs_dir.join("MANIFEST.tsv");
+    let manifest = std::fs::read(&manifest_path).map_err(|source| DataError::Io {
+        path: manifest_path.display().to_string(),
+        source,
+    })?;
+    let mut h = sha2::Sha256::new();
+    h.update(&manifest);
+    h.update(format!("fps={} static={}", opts.fps, opts.filter_static));
+    let key = hex::encode(h.finalize());
+    if !rebuild && let Some(ds) = store::load(cache_dir, "dataset", &key)? {
+        return Ok(ds);
+    }
+    let entries = manifest::parse_manifest(&String::from_utf8_lossy(&manifest))?;
+    let ds = build_dataset(rigs_dir, &entries, opts)?;
+    store::save(&ds, cache_dir, "dataset", &key)?;
+    Ok(ds)
 }

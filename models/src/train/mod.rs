@@ -2,6 +2,8 @@
 
 pub mod ema;
 pub mod optim;
-// pub mod trainer; (joins with the data builder)
+pub mod trainer;
+
+pub use trainer::{TrainConfig, TrainError, Trainer};
 
 

@@ -1,0 +1,130 @@
+//! `vips-train`: trains the pose-space denoiser on a folder of rigs.
+//!
+//! ```text
+//! vips-train --rigs ../shared/data/rigs --out runs/dev --steps 6000 --budget-min 45
+//! vips-train --rigs ../shared/data/rigs --out runs/full --include-dev --steps 6000
+//! ```
+//!
+//! Checkpoints go to `OUT/checkpoint` and a run resumes from there when restarted with the
+//! same arguments. At the end the EMA weights are written to `OUT/model` (model.safetensors +
+//! model.json), ready for `vips-eval`, `vips-sample` or the server.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Parser;
+use models::data::{BuildOptions, load_or_build};
+use models::train::{TrainConfig, Trainer};
+
+/// Command-line options.
+#[derive(Parser, Debug)]
+#[command(about = "Train the vips pose-space denoiser")]
+struct Args {
+    /// The rigs folder (with MANIFEST.tsv).
+    #[arg(long, default_value = "../shared/data/rigs")]
+    rigs: PathBuf,
+    /// Output folder: checkpoint/ and model/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Dataset cache folder.
+    #[arg(long, default_value = "cache")]
+    cache: PathBuf,
+    /// Rebuild the dataset cache.
+    #[arg(long)]
+    rebuild: bool,
+    /// Total optimiser steps.
+    #[arg(long, default_value_t = 6000)]
+    steps: u64,
+    /// Warm-up steps.
+    #[arg(long, default_value_t = 300)]
+    warmup: u64,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Rows per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Model width.
+    #[arg(long, default_value_t = 128)]
+    d: usize,
+    /// Transformer layers.
+    #[arg(long, default_value_t = 4)]
+    layers: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 4)]
+    heads: usize,
+    /// Feed-forward width.
+    #[arg(long, default_value_t = 256)]
+    ffn: usize,
+    /// Train on the dev split too.
+    #[arg(long)]
+    include_dev: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Stop (with a checkpoint) after this many minutes of this invocation.
+    #[arg(long, default_value_t = 600.0)]
+    budget_min: f64,
+    /// Threads for the tensor kernels.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    // candle's CPU kernels size their pool from RAYON_NUM_THREADS; set it before any kernel
+    // runs so the run uses exactly the cores asked for.
+    // SAFETY: set before any other thread starts.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    let started = std::time::Instant::now();
+    let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), args.rebuild)
+        .context("building the dataset")?;
+    let r = &ds.report;
+    eprintln!(
+        "dataset: {} files, {} imported, {} failed, {} without clips, {} clips kept, {} static clips dropped, {} frames, sigma_p {:.5} ({:.1} s)",
+        r.files,
+        r.imported,
+        r.failed.len(),
+        r.without_clips,
+        r.clips_kept,
+        r.clips_static,
+        r.frames,
+        ds.sigma_p,
+        started.elapsed().as_secs_f64()
+    );
+    for (f, e) in &r.failed {
+        eprintln!("  failed: {f}: {e}");
+    }
+    let mut cfg = TrainConfig {
+        batch: args.batch,
+        seed: args.seed,
+        include_dev: args.include_dev,
+        ..TrainConfig::default()
+    };
+    cfg.model.d_model = args.d;
+    cfg.model.layers = args.layers;
+    cfg.model.heads = args.heads;
+    cfg.model.ffn = args.ffn;
+    cfg.optim.total = args.steps;
+    cfg.optim.warmup = args.warmup;
+    cfg.optim.lr = args.lr;
+    let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
+    trainer.run(args.budget_min * 60.0)?;
+    let notes = format!(
+        "trained {} steps in {:.0} s wall on {} ({} split); data: {} rigs, {} frames; command: vips-train {}",
+        trainer.step(),
+        trainer.wall_s,
+        args.rigs.display(),
+        if args.include_dev { "train+dev" } else { "train only" },
+        ds.rigs.len(),
+        ds.report.frames,
+        std::env::args().skip(1).collect::<Vec<_>>().join(" ")
+    );
+    trainer.export(&args.out.join("model"), &notes)?;
+    eprintln!("wrote {}", args.out.join("model").display());
+    Ok(())
+}
