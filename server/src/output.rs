@@ -184,6 +184,10 @@ mod tests {
         let positions = p.positions.as_ref().unwrap();
         for (i, j) in rig.joints.iter().enumerate() {
             let Some(parent) = j.parent else { continue };
+            // A root model node under an unweighted joint is placed freely (DESIGN.md §2).
+            if j.is_node && !rig.joints[parent].is_node {
+                continue;
+            }
             let rest = j
                 .rest_position()
                 .distance(rig.joints[parent].rest_position());

@@ -61,6 +61,7 @@ pub struct ServerHandle {
     pub metrics: Arc<Metrics>,
     shutdown: Option<oneshot::Sender<()>>,
     serve: JoinHandle<Result<(), RunError>>,
+    worker: Worker,
     model_thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -80,8 +81,7 @@ impl ServerHandle {
             .await
             .map_err(|e| RunError::Setup(format!("server task: {e}")))?;
         if let Some(t) = self.model_thread.take() {
-            // The model thread exits once the last worker handle (held by the service) is gone
-            // and its queue is drained.
+            self.worker.stop();
             let _ = tokio::task::spawn_blocking(move || t.join()).await;
         }
         served
@@ -289,6 +289,7 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
         metrics,
         shutdown: Some(shutdown_tx),
         serve,
+        worker,
         model_thread: Some(model_thread),
     })
 }

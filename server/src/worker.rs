@@ -81,6 +81,8 @@ enum Msg {
         reply: oneshot::Sender<Result<Arc<PreparedPoseRig>, WorkerError>>,
     },
     Job(Submitted),
+    /// Fail whatever is left and exit (after the server has drained).
+    Stop,
 }
 
 struct Submitted {
@@ -131,6 +133,7 @@ impl Worker {
                     rx,
                     queue: VecDeque::new(),
                     running: Vec::new(),
+                    stopping: false,
                 };
                 match thread.warmup() {
                     Ok(elapsed) => {
@@ -152,6 +155,14 @@ impl Worker {
             },
             join,
         ))
+    }
+
+    /// Asks the model thread to exit once it has read everything queued before this call;
+    /// jobs still queued or running then get [`WorkerError::Stopped`]. For after the server has
+    /// drained: a connection that outlives the drain (an endless stream) cannot keep the
+    /// thread alive.
+    pub fn stop(&self) {
+        let _ = self.tx.send(Msg::Stop);
     }
 
     /// Watches the thread's lifecycle.
@@ -199,6 +210,8 @@ struct ModelThread {
     queue: VecDeque<Queued>,
     /// The batch being denoised.
     running: Vec<Running>,
+    /// A stop was requested.
+    stopping: bool,
 }
 
 impl ModelThread {
@@ -257,6 +270,10 @@ impl ModelThread {
                     }
                 }
             }
+            if self.stopping {
+                self.fail_all();
+                break;
+            }
             self.reap();
             self.admit();
             if self.running.is_empty() {
@@ -273,6 +290,7 @@ impl ModelThread {
                 let result = guarded(|| self.space.prepare(rig));
                 let _ = reply.send(result);
             }
+            Msg::Stop => self.stopping = true,
             Msg::Job(s) => {
                 if s.reply.is_closed() {
                     self.metrics.cancelled.inc();
@@ -296,6 +314,15 @@ impl ModelThread {
             }
         }
         self.metrics.queue_depth.set(self.queue.len() as i64);
+    }
+
+    /// Answers every queued and running job with [`WorkerError::Stopped`].
+    fn fail_all(&mut self) {
+        let running = self.running.drain(..).map(|r| r.queued);
+        for q in self.queue.drain(..).chain(running) {
+            let _ = q.reply.send(Err(WorkerError::Stopped));
+        }
+        self.metrics.queue_depth.set(0);
     }
 
     /// Drops cancelled jobs and fails expired ones, queued or running.

@@ -228,20 +228,23 @@ async fn bad_inputs_name_their_field() {
     server.shutdown().await.expect("shutdown");
 }
 
-/// Messages over the configured size are refused by the transport with RESOURCE_EXHAUSTED
-/// (tonic's code for an oversized message), before any decoding work.
+/// Messages over the configured size are refused by the transport (tonic answers OUT_OF_RANGE)
+/// before any decoding work; messages under it pass.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oversized_messages_are_refused() {
+    let glb = biped();
     let mut cfg = config();
-    cfg.max_message_bytes = 64 * 1024;
+    cfg.max_message_bytes = glb.len() + 4096;
     let (server, client) = start(cfg).await;
     let e = client
-        .upload_glb(vec![0u8; 200 * 1024])
+        .upload_glb(vec![0u8; glb.len() * 2])
         .await
         .expect_err("too big");
-    assert_eq!(code(&e), Code::ResourceExhausted, "{e}");
-    // Small messages still pass.
-    let info = client.upload_glb(snake()).await;
-    assert!(info.is_ok() || code(&info.unwrap_err()) == Code::ResourceExhausted);
+    assert_eq!(code(&e), Code::OutOfRange, "{e}");
+    assert!(message(&e).contains("too large"), "{e}");
+    client
+        .upload_glb(glb)
+        .await
+        .expect("a message under the limit passes");
     server.shutdown().await.expect("shutdown");
 }

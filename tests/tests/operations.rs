@@ -10,11 +10,10 @@ use common::*;
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 
-/// A request that keeps the model busy for a while: DDPM over every diffusion step with the
-/// largest count.
+/// A request that keeps the model busy for a while: DDPM over every diffusion step, 64 poses.
 async fn long_request(client: &client::Client, rig: &str) -> pb::SampleRequest {
     let limits = client.info().await.expect("info").limits.expect("limits");
-    let mut r = sample_req(rig, limits.max_count, 0, 0);
+    let mut r = sample_req(rig, limits.max_count.min(64), 0, 0);
     r.sampler = pb::Sampler::Ddpm as i32;
     r
 }
@@ -175,8 +174,8 @@ async fn client_reuploads_evicted_rigs() {
 async fn health_is_not_serving_until_warmup_is_done() {
     let mut cfg = config();
     // A warmup long enough to observe: DDIM with every step over a full batch.
-    cfg.warmup_count = 64;
-    cfg.warmup_steps = 100;
+    cfg.warmup_count = 32;
+    cfg.warmup_steps = 50;
     let handle = server::run::start(cfg).await.expect("start");
     let client = connect(&handle, None).await;
     let first = client
@@ -208,6 +207,9 @@ async fn health_is_not_serving_until_warmup_is_done() {
         client.health("").await.expect("health"),
         ServingStatus::Serving
     );
+    // An open Watch is an in-flight call: shutdown would wait for it (up to the drain
+    // timeout), so end it first.
+    drop(watch);
     handle.shutdown().await.expect("shutdown");
 }
 

@@ -86,7 +86,7 @@ async fn every_rpc_round_trips() {
         "a different seed gives different poses"
     );
 
-    // Bone-exact positions keep rest bone lengths.
+    // Bone-exact positions keep rest bone lengths below the root nodes.
     let mut exact = sample_req(&info.rig_id, 1, 3, 4);
     exact.output = Some(pb::OutputOptions {
         positions: true,
@@ -102,6 +102,10 @@ async fn every_rpc_round_trips() {
     let pose = &e.poses[0].positions;
     for (i, j) in info.joints.iter().enumerate() {
         let Some(p) = j.parent else { continue };
+        // A root model node under an unweighted joint is placed freely (DESIGN.md §2).
+        if j.is_node && !info.joints[p as usize].is_node {
+            continue;
+        }
         let (a, b) = (
             j.rest_position.unwrap(),
             info.joints[p as usize].rest_position.unwrap(),
@@ -173,7 +177,7 @@ async fn every_rpc_round_trips() {
                 target: Some(target),
                 weight: None,
             }],
-            pins: vec![0],
+            pins: vec![first_node(&info)],
             start: Some(rest),
             strength: None,
             steps: 4,

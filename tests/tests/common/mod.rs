@@ -86,6 +86,14 @@ pub fn rest_pose(info: &pb::RigInfo) -> pb::Pose {
     }
 }
 
+/// Index of the first model node (the hips in the procedural rigs).
+pub fn first_node(info: &pb::RigInfo) -> u32 {
+    info.joints
+        .iter()
+        .position(|j| j.is_node)
+        .expect("the rig has model nodes") as u32
+}
+
 /// Index of the last model node (a leaf in the procedural rigs).
 pub fn last_node(info: &pb::RigInfo) -> u32 {
     info.joints
