@@ -217,6 +217,7 @@ fn ddim_inversion_round_trips() {
         .zip(&x0[30..60])
         .map(|(a, b)| a - b)
         .collect::<Vec<_>>());
+    eprintln!("round trip: err {err}, spread {spread}");
     assert!(spread > 0.05, "samples do not differ (spread {spread})");
     assert!(
         err < 0.05 * spread,
@@ -229,6 +230,7 @@ fn ddim_inversion_round_trips() {
     let z1 = diffusion::invert(&m, &r, x0.clone(), 4, 1).unwrap();
     let x1 = diffusion::decode(&m, &r, z1, 4, steps).unwrap();
     let err1 = rms(&x0.iter().zip(&x1).map(|(a, b)| a - b).collect::<Vec<_>>());
+    eprintln!("noise err {zerr}, 1-step err {err1}");
     assert!(
         err1 > 2.0 * err,
         "1-step inversion {err1} vs {steps}-step {err}"
@@ -269,6 +271,7 @@ fn guidance_reduces_the_handle_energy() {
     let energy =
         |x: &[f32]| -> f32 { x.chunks(30).map(|p| g.energy(p, r.rest())).sum::<f32>() / 4.0 };
     let (ef, eg) = (energy(&free), energy(&guided));
+    eprintln!("energy guided {eg} unguided {ef}");
     assert!(eg < 0.5 * ef, "guided energy {eg} vs unguided {ef}");
     // Zero scale is the unguided sampler exactly (same seed, same rows).
     let mut zero = g.clone();

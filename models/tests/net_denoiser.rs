@@ -168,28 +168,32 @@ fn padding_does_not_change_a_rows_output() {
     let small = model.prepare(&random_rig(7, cfg.feature_dim, 12)).unwrap();
     let big = model.prepare(&random_rig(20, cfg.feature_dim, 13)).unwrap();
     let (x1, t1) = batch(&[&small], 7, 14);
-    let alone: Vec<f32> = model
-        .forward(&[&small], &x1, &t1)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
     // Same row padded to 20 next to the big rig.
     let (xb, _) = batch(&[&big], 20, 15);
     let x1p = x1.pad_with_zeros(1, 0, 13).unwrap();
     let x = Tensor::cat(&[&x1p, &xb], 0).unwrap();
     let t = Tensor::cat(&[&t1, &Tensor::new(&[40f32], &Device::Cpu).unwrap()], 0).unwrap();
-    let both = model.forward(&[&small, &big], &x, &t).unwrap();
-    let mixed: Vec<f32> = both
-        .i((0, ..7, ..))
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let diff = max_abs_diff(&alone, &mixed);
-    assert!(diff < 1e-5, "padding changed the output by {diff}");
+    let mut alone = Vec::new();
+    for ops in [Ops::Differentiable, Ops::Fused] {
+        let one: Vec<f32> = model
+            .forward_with(&[&small], &x1, &t1, ops)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let both = model.forward_with(&[&small, &big], &x, &t, ops).unwrap();
+        let mixed: Vec<f32> = both
+            .i((0, ..7, ..))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let diff = max_abs_diff(&one, &mixed);
+        assert!(diff < 1e-5, "{ops:?}: padding changed the output by {diff}");
+        alone = one;
+    }
     // And the relation bias matters: a different topology with the same everything else
     // changes the output (the check above is not trivially satisfied).
     let mut rest: Vec<[f32; 3]> = Vec::new();

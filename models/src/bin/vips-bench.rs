@@ -55,7 +55,8 @@ struct Args {
     /// Batch sizes for the DDIM-25 throughput table.
     #[arg(long, value_delimiter = ',', default_value = "1,8,32,128")]
     batches: Vec<usize>,
-    /// Side of the square GEMM used as the peak reference.
+    /// Side of the square GEMM used as the peak reference (0 skips the GEMM measurements).
+    /// GEMM rates use the fastest repeat: the least disturbed by other processes.
     #[arg(long, default_value_t = 2048)]
     gemm: usize,
     /// Skip the throughput table (quick latency check).
@@ -64,24 +65,51 @@ struct Args {
 }
 
 struct Stats {
+    /// Median wall seconds.
     median: f64,
     min: f64,
     max: f64,
+    /// Median CPU seconds (user + system, all threads) per run: on a shared machine this
+    /// is the work done, while wall time also counts waiting for a core.
+    cpu: f64,
+}
+
+/// User + system CPU time of this process (all threads), from /proc/self/stat.
+fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = s.rsplit_once(')').map(|(_, r)| r) else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (ticks(11) + ticks(12)) / 100.0
 }
 
 fn time<F: FnMut() -> Result<()>>(repeats: usize, mut f: F) -> Result<Stats> {
     f()?; // warm-up: allocator, thread pools, caches
     let mut v = Vec::with_capacity(repeats);
+    let mut c = Vec::with_capacity(repeats);
     for _ in 0..repeats.max(1) {
+        let c0 = cpu_seconds();
         let t = Instant::now();
         f()?;
         v.push(t.elapsed().as_secs_f64());
+        c.push(cpu_seconds() - c0);
     }
     v.sort_by(f64::total_cmp);
+    c.sort_by(f64::total_cmp);
     Ok(Stats {
         median: v[v.len() / 2],
         min: v[0],
         max: v[v.len() - 1],
+        cpu: c[c.len() / 2],
     })
 }
 
@@ -124,7 +152,7 @@ fn gemm_gflops(m: usize, k: usize, n: usize, repeats: usize) -> Result<f64> {
         std::hint::black_box(c);
         Ok(())
     })?;
-    Ok(2.0 * (m * k * n) as f64 / s.median / 1e9)
+    Ok(2.0 * (m * k * n) as f64 / s.min / 1e9)
 }
 
 fn main() -> Result<()> {
@@ -182,10 +210,16 @@ fn main() -> Result<()> {
         fps as f64 / 1e6
     );
 
-    let peak = gemm_gflops(args.gemm, args.gemm, args.gemm, args.repeats)?;
     let tokens = 32 * args.joints;
-    let ffn_shape = gemm_gflops(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?;
-    let qkv_shape = gemm_gflops(tokens, cfg.d_model, 3 * cfg.d_model, args.repeats.max(5))?;
+    let (peak, ffn_shape, qkv_shape) = if args.gemm == 0 {
+        (f64::NAN, f64::NAN, f64::NAN)
+    } else {
+        (
+            gemm_gflops(args.gemm, args.gemm, args.gemm, args.repeats)?,
+            gemm_gflops(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?,
+            gemm_gflops(tokens, cfg.d_model, 3 * cfg.d_model, args.repeats.max(5))?,
+        )
+    };
     println!(
         "candle f32 GEMM: {}³ {peak:.1} GFLOP/s; model shapes at batch 32: FFN [{tokens}×{}]·[{}×{}] {ffn_shape:.1} GFLOP/s, QKV [{tokens}×{}]·[{}×{}] {qkv_shape:.1} GFLOP/s",
         args.gemm,
@@ -213,25 +247,26 @@ fn main() -> Result<()> {
     let gf =
         |poses: usize, steps: usize, secs: f64| (fps * (poses * steps) as u64) as f64 / secs / 1e9;
     println!();
-    println!("| measurement | median s | min–max s | GFLOP/s | % of GEMM peak |");
-    println!("|---|---|---|---|---|");
+    println!("| measurement | median s | min–max s | CPU s | GFLOP/s | % of GEMM peak |");
+    println!("|---|---|---|---|---|---|");
     for (name, s, steps) in [
         ("10 poses DDPM-100", &ddpm, 100),
         ("10 poses DDIM-25", &ddim, 25),
     ] {
         let g = gf(10, steps, s.median);
         println!(
-            "| {name} | {:.4} | {:.4}–{:.4} | {g:.1} | {:.0}% |",
+            "| {name} | {:.4} | {:.4}–{:.4} | {:.2} | {g:.1} | {:.0}% |",
             s.median,
             s.min,
             s.max,
+            s.cpu,
             100.0 * g / peak
         );
     }
     if !args.latency_only {
         println!();
-        println!("| batch (DDIM-25) | median s | poses/s | GFLOP/s | % of GEMM peak |");
-        println!("|---|---|---|---|---|");
+        println!("| batch (DDIM-25) | median s | CPU s | poses/s | GFLOP/s | % of GEMM peak |");
+        println!("|---|---|---|---|---|---|");
         for &b in &args.batches {
             if b == 0 || b > diffusion::MAX_ROWS {
                 bail!("batch {b} is not in 1..={}", diffusion::MAX_ROWS);
@@ -239,8 +274,9 @@ fn main() -> Result<()> {
             let s = run(b, ddim25)?;
             let g = gf(b, 25, s.median);
             println!(
-                "| {b} | {:.4} | {:.1} | {g:.1} | {:.0}% |",
+                "| {b} | {:.4} | {:.2} | {:.1} | {g:.1} | {:.0}% |",
                 s.median,
+                s.cpu,
                 b as f64 / s.median,
                 100.0 * g / peak
             );

@@ -183,9 +183,12 @@ pub(crate) fn batch_energy(
     for (r, row) in rows.iter().enumerate() {
         let mut acc = vec![[0f32; 4]; jmax];
         for h in &row.guidance.handles {
-            let a = &mut acc[h.node];
-            for k in 0..3 {
-                a[k] += h.weight * h.target[k];
+            // Nodes were validated against the rig (n ≤ jmax) when the job was built.
+            let Some(a) = acc.get_mut(h.node) else {
+                continue;
+            };
+            for (ak, tk) in a.iter_mut().zip(&h.target) {
+                *ak += h.weight * tk;
             }
             a[3] += h.weight;
         }

@@ -18,7 +18,10 @@
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
+use std::sync::Arc;
+
 use super::NetError;
+use super::fast::{self, AttnDims, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops, softmax};
 
 /// The relation one-hot tables of a batch, in the layout the bias products need.
@@ -139,6 +142,67 @@ impl Block {
         let a2 = self.ln2.forward(&h, ops)?;
         let f = self.ff2.forward(&self.ff1.forward(&a2)?.gelu()?)?;
         Ok((h + f)?)
+    }
+}
+
+impl Block {
+    /// The inference form of [`Block::forward`] on the fused kernels of [`super::fast`]:
+    /// LN, one projection GEMM producing `[q | k | v | q·Eq | k·Ek]`, fused skeletal
+    /// attention, output GEMM + residual, LN, FFN GEMM + GELU, GEMM + residual.
+    pub(crate) fn forward_fused(
+        &self,
+        h: &Tensor,
+        dims: Dims,
+        rels: &[Arc<RelIndex>],
+        eye: &Tensor,
+    ) -> Result<Tensor, NetError> {
+        let Dims {
+            joints,
+            heads,
+            head_dim,
+            relations,
+            ..
+        } = dims;
+        let (w, b) = self.fused_projection(eye, dims)?;
+        let a = self.ln1.forward(h, Ops::Fused)?;
+        let proj = fast::linear(&a, &w, &b, None, false)?;
+        let attn = AttnDims {
+            joints,
+            heads,
+            head_dim,
+            relations,
+        };
+        let o = fast::attention(&proj, rels.to_vec(), attn)?;
+        let h = fast::linear(&o, self.out.weight(), self.out.bias(), Some(h), false)?;
+        let a2 = self.ln2.forward(&h, Ops::Fused)?;
+        let f = fast::linear(&a2, self.ff1.weight(), self.ff1.bias(), None, true)?;
+        fast::linear(&f, self.ff2.weight(), self.ff2.bias(), Some(&h), false)
+    }
+
+    /// The QKV weight extended with the relation projections folded in:
+    /// `Qe = (a·Wqᵀ + bq)·Eq_blk = a·(Eq_blkᵀ·Wq)ᵀ + bq·Eq_blk` (same for keys), pre-scaled
+    /// by 1/√dh. Rebuilt from the current weights on every forward (a few small products),
+    /// so it can never go stale.
+    fn fused_projection(&self, eye: &Tensor, dims: Dims) -> Result<(Tensor, Tensor), NetError> {
+        let Dims {
+            heads: nh,
+            head_dim: dh,
+            relations: r,
+            ..
+        } = dims;
+        let d = nh * dh;
+        let scale = 1.0 / (dh as f64).sqrt();
+        let (w, b) = (self.qkv.weight(), self.qkv.bias());
+        let mut ws = vec![w.clone()];
+        let mut bs = vec![b.clone()];
+        for (k, rel) in [&self.rel_q, &self.rel_k].into_iter().enumerate() {
+            let blk = block_diag(rel, eye, nh, dh, r)?.affine(scale, 0.0)?; // [d, H·R]
+            let wk = w.narrow(0, k * d, d)?; // [d, d_in]
+            let bk = b.narrow(0, k * d, d)?;
+            ws.push(blk.t()?.matmul(&wk)?);
+            bs.push(bk.unsqueeze(0)?.matmul(&blk)?.squeeze(0)?);
+        }
+        Ok((Tensor::cat(&ws, 0)?, Tensor::cat(&bs, 0)?))
     }
 }
 

@@ -8,6 +8,7 @@ use candle_nn::VarBuilder;
 use super::NetError;
 use super::attention::{Block, Dims, RelTables};
 use super::config::DenoiserConfig;
+use super::fast::{self, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops};
 use super::relations::RigCondition;
 use crate::diffusion::Schedule;
@@ -29,6 +30,8 @@ pub struct PreparedRig {
     rel_query: Tensor,
     /// `[n, R, n]` key-side relation one-hots.
     rel_key: Tensor,
+    /// Relation class indices for the fused attention.
+    rel_index: Arc<RelIndex>,
     rest: Vec<[f32; 3]>,
     parents: Vec<Option<usize>>,
 }
@@ -202,11 +205,13 @@ impl Denoiser {
             token = (token + in_f.forward(cond.features_tensor())?)?;
         }
         let (rel_query, rel_key) = cond.relation_tables(self.cfg.max_hops)?;
+        let classes = cond.relation_index(self.cfg.max_hops)?;
         Ok(PreparedRig {
             n,
             token,
             rel_query,
             rel_key,
+            rel_index: Arc::new(RelIndex { n, classes }),
             rest: cond.rest().to_vec(),
             parents: cond.parents().to_vec(),
         })
@@ -299,13 +304,6 @@ impl Denoiser {
             .broadcast_add(&temb.unsqueeze(1)?)?
             .reshape((b * jmax, d))?;
 
-        let tables = relation_tables(rows, &runs, jmax)?;
-        let (key_mask, valid) = if padded {
-            let (m, v) = masks(rows, jmax, &self.device)?;
-            (Some(m), Some(v))
-        } else {
-            (None, None)
-        };
         let dims = Dims {
             batch: b,
             joints: jmax,
@@ -313,12 +311,33 @@ impl Denoiser {
             head_dim: d / self.cfg.heads,
             relations: self.cfg.relation_classes(),
         };
+        let (key_mask, valid) = if padded {
+            let (m, v) = masks(rows, jmax, &self.device)?;
+            (Some(m), Some(v))
+        } else {
+            (None, None)
+        };
         let mut h = h;
-        for layer in &self.layers {
-            h = layer.forward(&h, dims, &tables, key_mask.as_ref(), &self.eye, ops)?;
-        }
-        let h = self.final_ln.forward(&h, ops)?;
-        let f = self.head2.forward(&self.head1.forward(&h)?.gelu()?)?;
+        let f = match ops {
+            Ops::Differentiable => {
+                let tables = relation_tables(rows, &runs, jmax)?;
+                for layer in &self.layers {
+                    h = layer.forward(&h, dims, &tables, key_mask.as_ref(), &self.eye, ops)?;
+                }
+                let h = self.final_ln.forward(&h, ops)?;
+                self.head2.forward(&self.head1.forward(&h)?.gelu()?)?
+            }
+            Ops::Fused => {
+                let rels: Vec<Arc<RelIndex>> = rows.iter().map(|r| r.rel_index.clone()).collect();
+                for layer in &self.layers {
+                    h = layer.forward_fused(&h, dims, &rels, &self.eye)?;
+                }
+                let h = self.final_ln.forward(&h, ops)?;
+                let (h1, h2) = (&self.head1, &self.head2);
+                let g = fast::linear(&h, h1.weight(), h1.bias(), None, true)?;
+                fast::linear(&g, h2.weight(), h2.bias(), None, false)?
+            }
+        };
         let f = f.reshape((b, jmax, 3))?;
         let mut out = f.broadcast_mul(&c_out)?;
         if self.cfg.precondition {

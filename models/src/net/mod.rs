@@ -16,6 +16,7 @@
 pub mod attention;
 pub mod config;
 pub mod denoiser;
+mod fast;
 pub mod init;
 pub mod layers;
 pub mod relations;

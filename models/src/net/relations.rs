@@ -244,6 +244,31 @@ impl RigCondition {
     }
 }
 
+impl RigCondition {
+    /// The relation classes of every pair as indices into the R relation embeddings,
+    /// row-major n×n: `[hop class, max_hops + 1 + edge type]` (what the fused attention reads
+    /// instead of the one-hot tables).
+    pub(crate) fn relation_index(&self, max_hops: usize) -> Result<Vec<[u8; 2]>, NetError> {
+        if max_hops + 1 + EdgeType::COUNT > usize::from(u8::MAX) {
+            return Err(NetError::Config {
+                field: "max_hops",
+                msg: format!("{max_hops} is too large"),
+            });
+        }
+        Ok(self
+            .hops
+            .iter()
+            .zip(&self.edges)
+            .map(|(&h, &e)| {
+                [
+                    usize::from(h).min(max_hops) as u8,
+                    (max_hops + 1 + e as usize) as u8,
+                ]
+            })
+            .collect())
+    }
+}
+
 /// Children lists; checks that parents index existing nodes and form a forest.
 fn children_of(parents: &[Option<usize>]) -> Result<Vec<Vec<usize>>, NetError> {
     let n = parents.len();
