@@ -143,7 +143,14 @@ fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
     Ok(Arc::new(model.prepare(&cond)?))
 }
 
-fn gemm_gflops(m: usize, k: usize, n: usize, repeats: usize) -> Result<f64> {
+/// A GEMM's rate: wall GFLOP/s of the fastest repeat (the least disturbed by other
+/// processes) and GFLOP per CPU-second (median), the load-robust per-core rate.
+struct Rate {
+    wall: f64,
+    per_cpu: f64,
+}
+
+fn gemm_rate(m: usize, k: usize, n: usize, repeats: usize) -> Result<Rate> {
     let dev = Device::Cpu;
     let a = Tensor::ones((m, k), DType::F32, &dev)?.affine(0.5, 0.1)?;
     let b = Tensor::ones((k, n), DType::F32, &dev)?.affine(0.25, 0.2)?;
@@ -152,7 +159,11 @@ fn gemm_gflops(m: usize, k: usize, n: usize, repeats: usize) -> Result<f64> {
         std::hint::black_box(c);
         Ok(())
     })?;
-    Ok(2.0 * (m * k * n) as f64 / s.min / 1e9)
+    let flop = 2.0 * (m * k * n) as f64;
+    Ok(Rate {
+        wall: flop / s.min / 1e9,
+        per_cpu: flop / s.cpu / 1e9,
+    })
 }
 
 fn main() -> Result<()> {
@@ -202,7 +213,7 @@ fn main() -> Result<()> {
         cfg.parameter_count()
     );
     println!(
-        "rig: {} joints; threads {}; repeats {} (median [min–max])",
+        "rig: {} joints; threads {}; repeats {}",
         args.joints, args.threads, args.repeats
     );
     println!(
@@ -211,24 +222,34 @@ fn main() -> Result<()> {
     );
 
     let tokens = 32 * args.joints;
-    let (peak, ffn_shape, qkv_shape) = if args.gemm == 0 {
-        (f64::NAN, f64::NAN, f64::NAN)
+    let nan = Rate {
+        wall: f64::NAN,
+        per_cpu: f64::NAN,
+    };
+    let (peak, ffn_shape) = if args.gemm == 0 {
+        (
+            nan,
+            Rate {
+                wall: f64::NAN,
+                per_cpu: f64::NAN,
+            },
+        )
     } else {
         (
-            gemm_gflops(args.gemm, args.gemm, args.gemm, args.repeats)?,
-            gemm_gflops(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?,
-            gemm_gflops(tokens, cfg.d_model, 3 * cfg.d_model, args.repeats.max(5))?,
+            gemm_rate(args.gemm, args.gemm, args.gemm, args.repeats)?,
+            gemm_rate(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?,
         )
     };
     println!(
-        "candle f32 GEMM: {}³ {peak:.1} GFLOP/s; model shapes at batch 32: FFN [{tokens}×{}]·[{}×{}] {ffn_shape:.1} GFLOP/s, QKV [{tokens}×{}]·[{}×{}] {qkv_shape:.1} GFLOP/s",
-        args.gemm,
-        cfg.d_model,
-        cfg.d_model,
-        cfg.ffn,
-        cfg.d_model,
-        cfg.d_model,
-        3 * cfg.d_model
+        "candle f32 GEMM {g}³: {:.1} GFLOP/s wall (best), {:.1} GFLOP per CPU-s; \
+         FFN shape [{tokens}×{d}]·[{d}×{f}]: {:.1} GFLOP/s wall, {:.1} per CPU-s",
+        peak.wall,
+        peak.per_cpu,
+        ffn_shape.wall,
+        ffn_shape.per_cpu,
+        g = args.gemm,
+        d = cfg.d_model,
+        f = cfg.ffn,
     );
 
     let run = |rows: usize, sampler: Sampler| -> Result<Stats> {
@@ -238,48 +259,45 @@ fn main() -> Result<()> {
             Ok(())
         })
     };
-    let ddim25 = Sampler::Ddim {
-        steps: 25,
-        eta: 0.0,
-    };
-    let ddpm = run(10, Sampler::Ddpm)?;
-    let ddim = run(10, ddim25)?;
-    let gf =
-        |poses: usize, steps: usize, secs: f64| (fps * (poses * steps) as u64) as f64 / secs / 1e9;
-    println!();
-    println!("| measurement | median s | min–max s | CPU s | GFLOP/s | % of GEMM peak |");
-    println!("|---|---|---|---|---|---|");
-    for (name, s, steps) in [
-        ("10 poses DDPM-100", &ddpm, 100),
-        ("10 poses DDIM-25", &ddim, 25),
-    ] {
-        let g = gf(10, steps, s.median);
-        println!(
-            "| {name} | {:.4} | {:.4}–{:.4} | {:.2} | {g:.1} | {:.0}% |",
+    // One table row: wall and CPU-time rates against the GEMM's.
+    let row = |first: String, poses: usize, steps: usize, s: &Stats| -> String {
+        let flop = (fps * (poses * steps) as u64) as f64;
+        let wall = flop / s.median / 1e9;
+        let per_cpu = flop / s.cpu / 1e9;
+        format!(
+            "| {first} | {:.4} | {:.4}–{:.4} | {:.2} | {:.1} | {wall:.1} | {:.0}% | {:.0}% |",
             s.median,
             s.min,
             s.max,
             s.cpu,
-            100.0 * g / peak
-        );
-    }
+            poses as f64 / s.median,
+            100.0 * wall / peak.wall,
+            100.0 * per_cpu / peak.per_cpu,
+        )
+    };
+    let header =
+        "| median s | min–max s | CPU s | poses/s | GFLOP/s | % GEMM (wall) | % GEMM (per CPU-s) |";
+    let ddim25 = Sampler::Ddim {
+        steps: 25,
+        eta: 0.0,
+    };
+    println!();
+    println!("| measurement {header}");
+    println!("|---|---|---|---|---|---|---|---|");
+    let ddpm = run(10, Sampler::Ddpm)?;
+    println!("{}", row("10 poses DDPM-100".into(), 10, 100, &ddpm));
+    let ddim = run(10, ddim25)?;
+    println!("{}", row("10 poses DDIM-25".into(), 10, 25, &ddim));
     if !args.latency_only {
         println!();
-        println!("| batch (DDIM-25) | median s | CPU s | poses/s | GFLOP/s | % of GEMM peak |");
-        println!("|---|---|---|---|---|---|");
+        println!("| batch, DDIM-25 {header}");
+        println!("|---|---|---|---|---|---|---|---|");
         for &b in &args.batches {
             if b == 0 || b > diffusion::MAX_ROWS {
                 bail!("batch {b} is not in 1..={}", diffusion::MAX_ROWS);
             }
             let s = run(b, ddim25)?;
-            let g = gf(b, 25, s.median);
-            println!(
-                "| {b} | {:.4} | {:.2} | {:.1} | {g:.1} | {:.0}% |",
-                s.median,
-                s.cpu,
-                b as f64 / s.median,
-                100.0 * g / peak
-            );
+            println!("{}", row(b.to_string(), b, 25, &s));
         }
     }
     println!();

@@ -18,7 +18,7 @@
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use super::NetError;
 use super::fast::{self, AttnDims, RelIndex};
@@ -55,6 +55,8 @@ pub(crate) struct Block {
     ln2: LayerNorm,
     ff1: Linear,
     ff2: Linear,
+    /// The fused projection ([`Block::fused_projection`]) of constant weights, built once.
+    fused: OnceLock<(Tensor, Tensor)>,
 }
 
 impl Block {
@@ -78,6 +80,7 @@ impl Block {
             ln2: LayerNorm::new(vb.pp("ln2"), d, eps)?,
             ff1: Linear::new(vb.pp("ff1"), d, ffn)?,
             ff2: Linear::new(vb.pp("ff2"), ffn, d)?,
+            fused: OnceLock::new(),
         })
     }
 
@@ -163,7 +166,16 @@ impl Block {
             relations,
             ..
         } = dims;
-        let (w, b) = self.fused_projection(eye, dims)?;
+        // Variables (training) may change between calls: rebuild. Constants: build once.
+        let trained = [self.qkv.weight(), self.qkv.bias(), &self.rel_q, &self.rel_k];
+        let (w, b) = if trained.iter().any(|t| t.is_variable()) {
+            self.fused_projection(eye, dims)?
+        } else if let Some(wb) = self.fused.get() {
+            wb.clone()
+        } else {
+            let wb = self.fused_projection(eye, dims)?;
+            self.fused.get_or_init(|| wb).clone()
+        };
         let a = self.ln1.forward(h, Ops::Fused)?;
         let proj = fast::linear(&a, &w, &b, None, false)?;
         let attn = AttnDims {
@@ -181,8 +193,8 @@ impl Block {
 
     /// The QKV weight extended with the relation projections folded in:
     /// `Qe = (a·Wqᵀ + bq)·Eq_blk = a·(Eq_blkᵀ·Wq)ᵀ + bq·Eq_blk` (same for keys), pre-scaled
-    /// by 1/√dh. Rebuilt from the current weights on every forward (a few small products),
-    /// so it can never go stale.
+    /// by 1/√dh. Cached for constant weights; rebuilt on every call when the weights are
+    /// training variables, so it can never go stale.
     fn fused_projection(&self, eye: &Tensor, dims: Dims) -> Result<(Tensor, Tensor), NetError> {
         let Dims {
             heads: nh,
