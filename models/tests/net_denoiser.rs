@@ -344,3 +344,23 @@ fn feature_dropout_changes_only_through_features() {
     assert!(c.with_features_kept(&[true]).is_err());
     let _ = DType::F32;
 }
+
+#[test]
+fn seeded_init_is_reproducible_and_types_are_thread_safe() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<Denoiser>();
+    send_sync::<PreparedRig>();
+    send_sync::<models::diffusion::Job>();
+    let cfg = small_config();
+    let (a, _) = random_model(&cfg, 61);
+    let (b, _) = random_model(&cfg, 61);
+    let (c, _) = random_model(&cfg, 62);
+    let cond = random_rig(5, cfg.feature_dim, 63);
+    let out = |m: &Denoiser| -> Vec<f32> {
+        let p = m.prepare(&cond).unwrap();
+        let (x, t) = batch(&[&p], 5, 64);
+        m.forward(&[&p], &x, &t).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    };
+    assert_eq!(out(&a), out(&b));
+    assert!(max_abs_diff(&out(&a), &out(&c)) > 1e-4);
+}
