@@ -359,7 +359,12 @@ fn seeded_init_is_reproducible_and_types_are_thread_safe() {
     let out = |m: &Denoiser| -> Vec<f32> {
         let p = m.prepare(&cond).unwrap();
         let (x, t) = batch(&[&p], 5, 64);
-        m.forward(&[&p], &x, &t).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        m.forward(&[&p], &x, &t)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
     };
     assert_eq!(out(&a), out(&b));
     assert!(max_abs_diff(&out(&a), &out(&c)) > 1e-4);

@@ -196,19 +196,14 @@ impl Block {
     /// by 1/√dh. Cached for constant weights; rebuilt on every call when the weights are
     /// training variables, so it can never go stale.
     fn fused_projection(&self, eye: &Tensor, dims: Dims) -> Result<(Tensor, Tensor), NetError> {
-        let Dims {
-            heads: nh,
-            head_dim: dh,
-            relations: r,
-            ..
-        } = dims;
+        let (nh, dh) = (dims.heads, dims.head_dim);
         let d = nh * dh;
         let scale = 1.0 / (dh as f64).sqrt();
         let (w, b) = (self.qkv.weight(), self.qkv.bias());
         let mut ws = vec![w.clone()];
         let mut bs = vec![b.clone()];
         for (k, rel) in [&self.rel_q, &self.rel_k].into_iter().enumerate() {
-            let blk = block_diag(rel, eye, nh, dh, r)?.affine(scale, 0.0)?; // [d, H·R]
+            let blk = block_diag(rel, eye, nh, dh, dims.relations)?.affine(scale, 0.0)?; // [d, H·R]
             let wk = w.narrow(0, k * d, d)?; // [d, d_in]
             let bk = b.narrow(0, k * d, d)?;
             ws.push(blk.t()?.matmul(&wk)?);

@@ -320,12 +320,7 @@ fn lanes_sum(v: &[f32]) -> f32 {
 /// unit-stride multiply-adds over j (scores) and over the head dimension (outputs).
 #[inline(always)]
 fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
-    let AttnDims {
-        heads: nh,
-        head_dim: dh,
-        relations: r,
-        ..
-    } = dims;
+    let (nh, dh, r) = (dims.heads, dims.head_dim, dims.relations);
     let d = nh * dh;
     let width = 3 * d + 2 * nh * r;
     let n = rel.n;
