@@ -285,6 +285,14 @@ fn gelu_inplace(v: &mut [f32]) {
     gelu_slice(v);
 }
 
+/// `acc += s · x` over 8 lanes (one vector register).
+#[inline(always)]
+fn axpy8(acc: &mut [f32; 8], s: f32, x: &[f32]) {
+    for (a, &xv) in acc.iter_mut().zip(x) {
+        *a += s * xv;
+    }
+}
+
 /// Lane-parallel max and sum (fixed order, so results are deterministic) that vectorise.
 #[inline(always)]
 fn lanes_max(v: &[f32]) -> f32 {
@@ -325,13 +333,15 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
     let width = 3 * d + 2 * nh * r;
     let n = rel.n;
     let scale = 1.0 / (dh as f32).sqrt();
+    // Scores run over j padded to a multiple of 8 (zeros in kᵀ), so the hot loop has no
+    // scalar remainder; max, sum and the value loop only read the real n entries.
+    let n8 = n.div_ceil(8) * 8;
     let mut q = vec![0f32; n * dh];
-    let mut kt = vec![0f32; dh * n];
+    let mut kt = vec![0f32; dh * n8];
     let mut v = vec![0f32; n * dh];
     let mut qe = vec![0f32; n * r];
     let mut ke = vec![0f32; n * r];
-    let mut logits = vec![0f32; n];
-    let mut o = vec![0f32; dh];
+    let mut logits = vec![0f32; n8];
     for h in 0..nh {
         let (qo, ko, vo) = (h * dh, d + h * dh, 2 * d + h * dh);
         let (qeo, keo) = (3 * d + h * r, 3 * d + nh * r + h * r);
@@ -341,18 +351,33 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
                 *dst = src * scale;
             }
             for e in 0..dh {
-                kt[e * n + j] = pj[ko + e];
+                kt[e * n8 + j] = pj[ko + e];
             }
             v[j * dh..(j + 1) * dh].copy_from_slice(&pj[vo..vo + dh]);
             qe[j * r..(j + 1) * r].copy_from_slice(&pj[qeo..qeo + r]);
             ke[j * r..(j + 1) * r].copy_from_slice(&pj[keo..keo + r]);
         }
         for i in 0..n {
-            logits.fill(0.0);
-            for e in 0..dh {
-                let qv = q[i * dh + e];
-                for (l, &kv) in logits.iter_mut().zip(&kt[e * n..(e + 1) * n]) {
-                    *l += qv * kv;
+            // Scores, 8 keys at a time; e is unrolled by 4 into independent accumulators so
+            // the adds do not wait on each other.
+            let qi = &q[i * dh..(i + 1) * dh];
+            for (jb, lchunk) in logits.chunks_exact_mut(8).enumerate() {
+                let mut a = [[0f32; 8]; 4];
+                let mut e = 0;
+                while e + 4 <= dh {
+                    for (u, au) in a.iter_mut().enumerate() {
+                        let at = (e + u) * n8 + jb * 8;
+                        axpy8(au, qi[e + u], &kt[at..at + 8]);
+                    }
+                    e += 4;
+                }
+                while e < dh {
+                    let at = e * n8 + jb * 8;
+                    axpy8(&mut a[0], qi[e], &kt[at..at + 8]);
+                    e += 1;
+                }
+                for (t, l) in lchunk.iter_mut().enumerate() {
+                    *l = (a[0][t] + a[1][t]) + (a[2][t] + a[3][t]);
                 }
             }
             let qei = &qe[i * r..(i + 1) * r];
@@ -365,19 +390,41 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
                 let kej = &ke[j * r..(j + 1) * r];
                 *l += qei[c0] + qei[c1] + kej[c0] + kej[c1];
             }
-            let max = lanes_max(&logits);
+            let max = lanes_max(&logits[..n]);
             for l in logits.iter_mut() {
                 *l = exp_neg(*l - max);
             }
-            let inv = 1.0 / lanes_sum(&logits);
-            o.fill(0.0);
-            for (j, &w) in logits.iter().enumerate() {
-                let w = w * inv;
-                for (ov, &vv) in o.iter_mut().zip(&v[j * dh..(j + 1) * dh]) {
-                    *ov += w * vv;
+            let inv = 1.0 / lanes_sum(&logits[..n]);
+            // Outputs, 8 head dimensions at a time (register accumulator), tail scalar.
+            let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
+            let full = dh / 8 * 8;
+            for c in (0..full).step_by(8) {
+                let mut a = [[0f32; 8]; 4];
+                let w = &logits[..n];
+                let mut j = 0;
+                while j + 4 <= n {
+                    for (u, au) in a.iter_mut().enumerate() {
+                        let at = (j + u) * dh + c;
+                        axpy8(au, w[j + u], &v[at..at + 8]);
+                    }
+                    j += 4;
+                }
+                while j < n {
+                    axpy8(&mut a[0], w[j], &v[j * dh + c..j * dh + c + 8]);
+                    j += 1;
+                }
+                for (t, o) in dst[c..c + 8].iter_mut().enumerate() {
+                    *o = ((a[0][t] + a[1][t]) + (a[2][t] + a[3][t])) * inv;
                 }
             }
-            out[i * d + h * dh..i * d + (h + 1) * dh].copy_from_slice(&o);
+            for (c, o) in dst.iter_mut().enumerate().skip(full) {
+                let sum: f32 = logits[..n]
+                    .iter()
+                    .enumerate()
+                    .map(|(j, &w)| w * v[j * dh + c])
+                    .sum();
+                *o = sum * inv;
+            }
         }
     }
 }
