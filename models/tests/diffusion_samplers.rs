@@ -432,3 +432,34 @@ fn jobs_reject_bad_specs() {
     let other = Schedule::cosine(50).unwrap();
     assert!(step_jobs(&m, &other, &mut [&mut job]).is_err());
 }
+
+#[test]
+fn large_batches_are_sliced_without_changing_results() {
+    // 50 rows × 50 nodes = 2500 tokens > FORWARD_TOKENS: the engine runs two slices.
+    let m = model(16);
+    let r = rig(&m, 50, 17);
+    let rows = 50;
+    assert!(rows * 50 > diffusion::engine::FORWARD_TOKENS);
+    let spec = JobSpec {
+        kind: JobKind::Sample(Sampler::Ddim { steps: 1, eta: 0.0 }),
+        rows,
+        seed: 3,
+        start: None,
+    };
+    let mut job = Job::new(r.clone(), spec, m.schedule()).unwrap();
+    let x_t = job.state().to_vec();
+    diffusion::run_to_completion(&m, &mut [&mut job]).unwrap();
+    // One DDIM step from T−1 to the clean level returns the network's x0 exactly.
+    let x = candle_core::Tensor::from_vec(x_t, (rows, 50, 3), &Device::Cpu).unwrap();
+    let t = candle_core::Tensor::from_vec(vec![99f32; rows], rows, &Device::Cpu).unwrap();
+    let refs: Vec<&PreparedRig> = (0..rows).map(|_| r.as_ref()).collect();
+    let direct: Vec<f32> = m
+        .forward(&refs, &x, &t)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let d = max_abs_diff(job.output().unwrap(), &direct);
+    assert!(d < 1e-5, "sliced vs whole batch differ by {d}");
+}

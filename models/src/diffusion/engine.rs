@@ -28,6 +28,9 @@ use super::schedule::Schedule;
 use super::step::{Coeffs, Move, ddim_moves, ddpm_moves, invert_moves};
 use crate::net::{Denoiser, Ops, PreparedRig};
 
+/// Token budget of one forward slice inside [`step_jobs`] (see `predict`).
+pub const FORWARD_TOKENS: usize = 2048;
+
 /// Largest number of rows one job may hold.
 pub const MAX_ROWS: usize = 4096;
 
@@ -295,6 +298,10 @@ pub fn step_jobs(
 
 /// One forward over the rows of `jobs` with the given per-job inputs (`rows × n × 3`
 /// each). Returns the predictions flattened as `[B, Jmax, 3]` and Jmax.
+///
+/// Large batches run as consecutive slices of at most [`FORWARD_TOKENS`] tokens: rows are
+/// independent, so this changes nothing but keeps each slice's activations in cache (the
+/// FFN hidden layer of 128 poses × 50 joints is 26 MB).
 fn predict(
     model: &Denoiser,
     jobs: &[&Job],
@@ -302,8 +309,23 @@ fn predict(
     ops: Ops,
 ) -> Result<(Vec<f32>, usize), DiffusionError> {
     let (x, t, rows, jmax) = assemble(jobs, inputs)?;
-    let out = model.forward_with(&rows, &x, &t, ops)?;
-    Ok((out.flatten_all()?.to_vec1()?, jmax))
+    let per = (FORWARD_TOKENS / jmax).max(1);
+    if rows.len() <= per {
+        let out = model.forward_with(&rows, &x, &t, ops)?;
+        return Ok((out.flatten_all()?.to_vec1()?, jmax));
+    }
+    let mut all = Vec::with_capacity(rows.len() * jmax * 3);
+    for start in (0..rows.len()).step_by(per) {
+        let len = per.min(rows.len() - start);
+        let out = model.forward_with(
+            &rows[start..start + len],
+            &x.narrow(0, start, len)?,
+            &t.narrow(0, start, len)?,
+            ops,
+        )?;
+        all.extend(out.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok((all, jmax))
 }
 
 type Batch<'a> = (Tensor, Tensor, Vec<&'a PreparedRig>, usize);
