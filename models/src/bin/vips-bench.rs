@@ -74,22 +74,22 @@ struct Stats {
     cpu: f64,
 }
 
-/// User + system CPU time of this process (all threads), from /proc/self/stat.
+/// CPU time of this process in seconds: the sum of every thread's run time from
+/// /proc/self/task/*/schedstat (nanoseconds; /proc/self/stat only counts 10 ms ticks).
 fn cpu_seconds() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
         return f64::NAN;
     };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let Some(rest) = s.rsplit_once(')').map(|(_, r)| r) else {
-        return f64::NAN;
-    };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| {
-        f.get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(f64::NAN)
-    };
-    (ticks(11) + ticks(12)) / 100.0
+    let mut ns = 0u64;
+    for task in dir.flatten() {
+        let stat = std::fs::read_to_string(task.path().join("schedstat")).unwrap_or_default();
+        ns += stat
+            .split_whitespace()
+            .next()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+    }
+    ns as f64 / 1e9
 }
 
 fn time<F: FnMut() -> Result<()>>(repeats: usize, mut f: F) -> Result<Stats> {
@@ -154,12 +154,17 @@ fn gemm_rate(m: usize, k: usize, n: usize, repeats: usize) -> Result<Rate> {
     let dev = Device::Cpu;
     let a = Tensor::ones((m, k), DType::F32, &dev)?.affine(0.5, 0.1)?;
     let b = Tensor::ones((k, n), DType::F32, &dev)?.affine(0.25, 0.2)?;
+    // Enough products per timed run for ≥ ~50 ms of work at 250 GFLOP/s.
+    let flop1 = 2.0 * (m * k * n) as f64;
+    let reps = ((12.5e9 / flop1).ceil() as usize).max(1);
     let s = time(repeats, || {
-        let c = a.matmul(&b)?;
-        std::hint::black_box(c);
+        for _ in 0..reps {
+            let c = a.matmul(&b)?;
+            std::hint::black_box(c);
+        }
         Ok(())
     })?;
-    let flop = 2.0 * (m * k * n) as f64;
+    let flop = flop1 * reps as f64;
     Ok(Rate {
         wall: flop / s.min / 1e9,
         per_cpu: flop / s.cpu / 1e9,

@@ -46,14 +46,21 @@ fn threads() -> usize {
     candle_core::utils::get_num_threads()
 }
 
+/// `a·b + c`: one fused instruction in the FMA builds (`F = true`), plain otherwise (where
+/// `mul_add` would fall back to a slow software routine).
+#[inline(always)]
+fn fmadd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if F { a.mul_add(b, c) } else { a * b + c }
+}
+
 /// Fast GELU (tanh form, as candle's `gelu`): `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`,
 /// with tanh from a polynomial exp. Max abs error vs libm about 1e-6 (tested).
 #[inline(always)]
-fn gelu(x: f32) -> f32 {
+fn gelu<const F: bool>(x: f32) -> f32 {
     const K: f32 = 0.797_884_6; // √(2/π)
     let u = K * x * (1.0 + 0.044_715 * x * x);
     // tanh(u) = sign(u)·(1 − e)/(1 + e), e = exp(−2|u|) ∈ (0, 1]
-    let e = exp_neg(-2.0 * u.abs());
+    let e = exp_neg::<F>(-2.0 * u.abs());
     let t = (1.0 - e) / (1.0 + e);
     0.5 * x * (1.0 + t.copysign(u))
 }
@@ -61,7 +68,7 @@ fn gelu(x: f32) -> f32 {
 /// exp(x) for x ≤ 0 (clamped at −87): Cody–Waite reduction and a degree-6 polynomial.
 /// Branch-free so loops over it vectorise.
 #[inline(always)]
-fn exp_neg(x: f32) -> f32 {
+fn exp_neg<const F: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
@@ -71,11 +78,10 @@ fn exp_neg(x: f32) -> f32 {
     let t = x * LOG2E + 12_582_912.0;
     let n = t - 12_582_912.0;
     let r = x - n * LN2_HI - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (0.166_666_67
-                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let mut p = 0.001_388_889f32;
+    for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+        p = fmadd::<F>(p, r, c);
+    }
     let bits = t.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23;
     p * f32::from_bits(bits)
 }
@@ -118,10 +124,14 @@ impl LinearOp {
         if k != k2 || self.bias.len() != n {
             candle_core::bail!("linear: x {m}×{k}, W {n}×{k2}, bias {}", self.bias.len());
         }
+        if residual.is_some() && self.gelu {
+            candle_core::bail!("linear: GELU after a residual add is not supported");
+        }
         if residual.is_some_and(|r| r.len() != m * n) {
             candle_core::bail!("linear: residual does not match {m}×{n}");
         }
         // Pre-fill the destination with bias (+ residual); the GEMM accumulates onto it.
+        // With GELU the bias joins the activation pass instead (one pass fewer).
         let mut dst: Vec<f32> = Vec::with_capacity(m * n);
         match residual {
             Some(r) => {
@@ -129,12 +139,14 @@ impl LinearOp {
                     dst.extend(row.iter().zip(&self.bias).map(|(a, b)| a + b));
                 }
             }
+            None if self.gelu => dst.resize(m * n, 0.0),
             None => {
                 for _ in 0..m {
                     dst.extend_from_slice(&self.bias);
                 }
             }
         }
+        let read_dst = residual.is_some() || !self.gelu;
         let t = threads();
         let par = if t > 1 {
             gemm::Parallelism::Rayon(t)
@@ -151,7 +163,7 @@ impl LinearOp {
                 dst.as_mut_ptr(),
                 1,
                 n as isize,
-                true,
+                read_dst,
                 x.as_ptr(),
                 1,
                 k as isize,
@@ -168,9 +180,10 @@ impl LinearOp {
         }
         if self.gelu {
             if m * n >= PAR_MIN {
-                dst.par_chunks_mut(8192).for_each(gelu_inplace);
+                dst.par_chunks_mut(n * 64)
+                    .for_each(|c| bias_gelu(c, &self.bias));
             } else {
-                gelu_inplace(&mut dst);
+                bias_gelu(&mut dst, &self.bias);
             }
         }
         Ok((CpuStorage::F32(dst), Shape::from((m, n))))
@@ -245,7 +258,7 @@ impl AttentionOp {
             unsafe { attention_row_avx2(self.dims, rel, p, out) };
             return;
         }
-        attention_row(self.dims, rel, p, out);
+        attention_row::<false>(self.dims, rel, p, out);
     }
 }
 
@@ -259,37 +272,40 @@ fn has_avx2_fma() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn attention_row_avx2(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
-    attention_row(dims, rel, p, out);
+    attention_row::<true>(dims, rel, p, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn gelu_avx2(v: &mut [f32]) {
-    gelu_slice(v);
+fn bias_gelu_avx2(v: &mut [f32], bias: &[f32]) {
+    bias_gelu_rows::<true>(v, bias);
 }
 
+/// `v ← GELU(v + bias)` row by row (`v` holds whole rows of `bias.len()` values).
 #[inline(always)]
-fn gelu_slice(v: &mut [f32]) {
-    for x in v.iter_mut() {
-        *x = gelu(*x);
+fn bias_gelu_rows<const F: bool>(v: &mut [f32], bias: &[f32]) {
+    for row in v.chunks_exact_mut(bias.len()) {
+        for (x, &b) in row.iter_mut().zip(bias) {
+            *x = gelu::<F>(*x + b);
+        }
     }
 }
 
-fn gelu_inplace(v: &mut [f32]) {
+fn bias_gelu(v: &mut [f32], bias: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
-        unsafe { gelu_avx2(v) };
+        unsafe { bias_gelu_avx2(v, bias) };
         return;
     }
-    gelu_slice(v);
+    bias_gelu_rows::<false>(v, bias);
 }
 
 /// `acc += s · x` over 8 lanes (one vector register).
 #[inline(always)]
-fn axpy8(acc: &mut [f32; 8], s: f32, x: &[f32]) {
+fn axpy8<const F: bool>(acc: &mut [f32; 8], s: f32, x: &[f32]) {
     for (a, &xv) in acc.iter_mut().zip(x) {
-        *a += s * xv;
+        *a = fmadd::<F>(s, xv, *a);
     }
 }
 
@@ -327,7 +343,7 @@ fn lanes_sum(v: &[f32]) -> f32 {
 /// projections are first gathered into contiguous buffers, so the inner loops are
 /// unit-stride multiply-adds over j (scores) and over the head dimension (outputs).
 #[inline(always)]
-fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
+fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
     let (nh, dh, r) = (dims.heads, dims.head_dim, dims.relations);
     let d = nh * dh;
     let width = 3 * d + 2 * nh * r;
@@ -367,13 +383,13 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
                 while e + 4 <= dh {
                     for (u, au) in a.iter_mut().enumerate() {
                         let at = (e + u) * n8 + jb * 8;
-                        axpy8(au, qi[e + u], &kt[at..at + 8]);
+                        axpy8::<F>(au, qi[e + u], &kt[at..at + 8]);
                     }
                     e += 4;
                 }
                 while e < dh {
                     let at = e * n8 + jb * 8;
-                    axpy8(&mut a[0], qi[e], &kt[at..at + 8]);
+                    axpy8::<F>(&mut a[0], qi[e], &kt[at..at + 8]);
                     e += 1;
                 }
                 for (t, l) in lchunk.iter_mut().enumerate() {
@@ -392,7 +408,7 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
             }
             let max = lanes_max(&logits[..n]);
             for l in logits.iter_mut() {
-                *l = exp_neg(*l - max);
+                *l = exp_neg::<F>(*l - max);
             }
             let inv = 1.0 / lanes_sum(&logits[..n]);
             // Outputs, 8 head dimensions at a time (register accumulator), tail scalar.
@@ -405,12 +421,12 @@ fn attention_row(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
                 while j + 4 <= n {
                     for (u, au) in a.iter_mut().enumerate() {
                         let at = (j + u) * dh + c;
-                        axpy8(au, w[j + u], &v[at..at + 8]);
+                        axpy8::<F>(au, w[j + u], &v[at..at + 8]);
                     }
                     j += 4;
                 }
                 while j < n {
-                    axpy8(&mut a[0], w[j], &v[j * dh + c..j * dh + c + 8]);
+                    axpy8::<F>(&mut a[0], w[j], &v[j * dh + c..j * dh + c + 8]);
                     j += 1;
                 }
                 for (t, o) in dst[c..c + 8].iter_mut().enumerate() {
@@ -485,10 +501,15 @@ mod tests {
         let mut worst_g = 0f32;
         for i in 0..20_000 {
             let x = -87.0 + i as f32 * (87.0 / 20_000.0);
-            worst_e = worst_e.max((exp_neg(x) - x.exp()).abs() / x.exp().max(1e-30));
             let g = -10.0 + i as f32 * (20.0 / 20_000.0);
             let exact = 0.5 * g * (1.0 + (0.797_884_6 * g * (1.0 + 0.044_715 * g * g)).tanh());
-            worst_g = worst_g.max((gelu(g) - exact).abs());
+            for (e, ge) in [
+                (exp_neg::<false>(x), gelu::<false>(g)),
+                (exp_neg::<true>(x), gelu::<true>(g)),
+            ] {
+                worst_e = worst_e.max((e - x.exp()).abs() / x.exp().max(1e-30));
+                worst_g = worst_g.max((ge - exact).abs());
+            }
         }
         assert!(worst_e < 1e-6, "exp relative error {worst_e}");
         assert!(worst_g < 2e-6, "gelu abs error {worst_g}");
