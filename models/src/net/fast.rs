@@ -53,26 +53,24 @@ fn fmadd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
     if F { a.mul_add(b, c) } else { a * b + c }
 }
 
-/// Fast GELU (tanh form, as candle's `gelu`): `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`,
-/// with tanh from a polynomial exp. Max abs error vs libm about 1e-6 (tested).
+/// Fast GELU (tanh form, as candle's `gelu`): `0.5·x·(1 + tanh(u))` with
+/// `u = √(2/π)·(x + 0.044715·x³)`, computed as the identical `x / (1 + e^(−2u))` with a
+/// polynomial exp. Max abs error vs libm about 1e-6 (tested).
 #[inline(always)]
 fn gelu<const F: bool>(x: f32) -> f32 {
-    const K: f32 = 0.797_884_6; // √(2/π)
-    let u = K * x * (1.0 + 0.044_715 * x * x);
-    // tanh(u) = sign(u)·(1 − e)/(1 + e), e = exp(−2|u|) ∈ (0, 1]
-    let e = exp_neg::<F>(-2.0 * u.abs());
-    let t = (1.0 - e) / (1.0 + e);
-    0.5 * x * (1.0 + t.copysign(u))
+    const K2: f32 = 2.0 * 0.797_884_6; // 2·√(2/π)
+    let u2 = K2 * x * fmadd::<F>(0.044_715 * x, x, 1.0);
+    x / (1.0 + fast_exp::<F>(-u2))
 }
 
-/// exp(x) for x ≤ 0 (clamped at −87): Cody–Waite reduction and a degree-6 polynomial.
-/// Branch-free so loops over it vectorise.
+/// exp(x), x clamped to [−87, 88] (results stay finite and normal): Cody–Waite reduction
+/// and a degree-6 polynomial. Branch-free so loops over it vectorise.
 #[inline(always)]
-fn exp_neg<const F: bool>(x: f32) -> f32 {
+fn fast_exp<const F: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    let x = x.max(-87.0);
+    let x = x.clamp(-87.0, 88.0);
     // n = round(x·log2e) with the 1.5·2²³ trick: t's low mantissa bits hold n, so 2ⁿ is
     // built with integer ops only (a float→int cast would not vectorise).
     let t = x * LOG2E + 12_582_912.0;
@@ -408,7 +406,7 @@ fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: 
             }
             let max = lanes_max(&logits[..n]);
             for l in logits.iter_mut() {
-                *l = exp_neg::<F>(*l - max);
+                *l = fast_exp::<F>(*l - max);
             }
             let inv = 1.0 / lanes_sum(&logits[..n]);
             // Outputs, 8 head dimensions at a time (register accumulator), tail scalar.
@@ -500,12 +498,12 @@ mod tests {
         let mut worst_e = 0f32;
         let mut worst_g = 0f32;
         for i in 0..20_000 {
-            let x = -87.0 + i as f32 * (87.0 / 20_000.0);
+            let x = -87.0 + i as f32 * (175.0 / 20_000.0);
             let g = -10.0 + i as f32 * (20.0 / 20_000.0);
             let exact = 0.5 * g * (1.0 + (0.797_884_6 * g * (1.0 + 0.044_715 * g * g)).tanh());
             for (e, ge) in [
-                (exp_neg::<false>(x), gelu::<false>(g)),
-                (exp_neg::<true>(x), gelu::<true>(g)),
+                (fast_exp::<false>(x), gelu::<false>(g)),
+                (fast_exp::<true>(x), gelu::<true>(g)),
             ] {
                 worst_e = worst_e.max((e - x.exp()).abs() / x.exp().max(1e-30));
                 worst_g = worst_g.max((ge - exact).abs());
