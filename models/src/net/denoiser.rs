@@ -211,7 +211,7 @@ impl Denoiser {
             token,
             rel_query,
             rel_key,
-            rel_index: Arc::new(RelIndex { n, classes }),
+            rel_index: Arc::new(RelIndex::new(n, self.cfg.relation_classes(), classes)?),
             rest: cond.rest().to_vec(),
             parents: cond.parents().to_vec(),
         })

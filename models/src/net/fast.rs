@@ -28,8 +28,33 @@ const PAR_MIN: usize = 1 << 15;
 /// `[hop class, edge class]` as indices into the R relation embeddings.
 #[derive(Debug)]
 pub(crate) struct RelIndex {
-    pub n: usize,
-    pub classes: Vec<[u8; 2]>,
+    n: usize,
+    relations: usize,
+    classes: Vec<[u8; 2]>,
+}
+
+impl RelIndex {
+    /// Checks that there are n² pairs and every class is below `relations` (the kernel
+    /// relies on this to index without bounds checks).
+    pub(crate) fn new(n: usize, relations: usize, classes: Vec<[u8; 2]>) -> Result<Self, NetError> {
+        let ok = classes.len() == n * n
+            && classes
+                .iter()
+                .all(|c| usize::from(c[0]) < relations && usize::from(c[1]) < relations);
+        if !ok {
+            return Err(NetError::Input {
+                field: "relations",
+                msg: format!(
+                    "relation index of {n} nodes is inconsistent with {relations} classes"
+                ),
+            });
+        }
+        Ok(Self {
+            n,
+            relations,
+            classes,
+        })
+    }
 }
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
@@ -301,7 +326,7 @@ fn bias_gelu(v: &mut [f32], bias: &[f32]) {
 
 /// `acc += s · x` over 8 lanes (one vector register).
 #[inline(always)]
-fn axpy8<const F: bool>(acc: &mut [f32; 8], s: f32, x: &[f32]) {
+fn axpy8<const F: bool>(acc: &mut [f32; 8], s: f32, x: &[f32; 8]) {
     for (a, &xv) in acc.iter_mut().zip(x) {
         *a = fmadd::<F>(s, xv, *a);
     }
@@ -337,107 +362,96 @@ fn lanes_sum(v: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
 }
 
-/// The attention of one batch row, all heads. Per head the row's q, kᵀ, v and relation
-/// projections are first gathered into contiguous buffers, so the inner loops are
-/// unit-stride multiply-adds over j (scores) and over the head dimension (outputs).
+/// The attention of one batch row, all heads. Per head the row's keys and values are first
+/// gathered into 8-wide blocks (`kᵀ` as `[key block][dim]`, `v` as `[dim block][key]`), so
+/// both products run as unit-stride multiply-adds into register accumulators.
 #[inline(always)]
 fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
     let (nh, dh, r) = (dims.heads, dims.head_dim, dims.relations);
     let d = nh * dh;
     let width = 3 * d + 2 * nh * r;
     let n = rel.n;
+    let (nb, db) = (n.div_ceil(8), dh.div_ceil(8));
     let scale = 1.0 / (dh as f32).sqrt();
-    // Scores run over j padded to a multiple of 8 (zeros in kᵀ), so the hot loop has no
-    // scalar remainder; max, sum and the value loop only read the real n entries.
-    let n8 = n.div_ceil(8) * 8;
     let mut q = vec![0f32; n * dh];
-    let mut kt = vec![0f32; dh * n8];
-    let mut v = vec![0f32; n * dh];
+    let mut kb = vec![[0f32; 8]; nb * dh]; // kb[jb·dh + e][t] = k[jb·8 + t][e]
+    let mut vb = vec![[0f32; 8]; db * n]; // vb[cb·n + j][t] = v[j][cb·8 + t]
     let mut qe = vec![0f32; n * r];
     let mut ke = vec![0f32; n * r];
-    let mut logits = vec![0f32; n8];
+    let mut logits = vec![0f32; nb * 8];
     for h in 0..nh {
         let (qo, ko, vo) = (h * dh, d + h * dh, 2 * d + h * dh);
         let (qeo, keo) = (3 * d + h * r, 3 * d + nh * r + h * r);
-        for j in 0..n {
-            let pj = &p[j * width..(j + 1) * width];
+        for (j, pj) in p.chunks_exact(width).take(n).enumerate() {
             for (dst, &src) in q[j * dh..(j + 1) * dh].iter_mut().zip(&pj[qo..qo + dh]) {
                 *dst = src * scale;
             }
-            for e in 0..dh {
-                kt[e * n8 + j] = pj[ko + e];
+            let (jb, t) = (j / 8, j % 8);
+            for (e, blk) in kb[jb * dh..(jb + 1) * dh].iter_mut().enumerate() {
+                blk[t] = pj[ko + e];
             }
-            v[j * dh..(j + 1) * dh].copy_from_slice(&pj[vo..vo + dh]);
+            for (e, &x) in pj[vo..vo + dh].iter().enumerate() {
+                vb[(e / 8) * n + j][e % 8] = x;
+            }
             qe[j * r..(j + 1) * r].copy_from_slice(&pj[qeo..qeo + r]);
             ke[j * r..(j + 1) * r].copy_from_slice(&pj[keo..keo + r]);
         }
-        for i in 0..n {
-            // Scores, 8 keys at a time; e is unrolled by 4 into independent accumulators so
-            // the adds do not wait on each other.
-            let qi = &q[i * dh..(i + 1) * dh];
+        for (i, qi) in q.chunks_exact(dh).enumerate() {
+            // Scores: per block of 8 keys, dims unrolled by 4 into independent accumulators.
             for (jb, lchunk) in logits.chunks_exact_mut(8).enumerate() {
+                let kcol = &kb[jb * dh..(jb + 1) * dh];
                 let mut a = [[0f32; 8]; 4];
-                let mut e = 0;
-                while e + 4 <= dh {
-                    for (u, au) in a.iter_mut().enumerate() {
-                        let at = (e + u) * n8 + jb * 8;
-                        axpy8::<F>(au, qi[e + u], &kt[at..at + 8]);
+                let (q4, k4) = (qi.chunks_exact(4), kcol.chunks_exact(4));
+                let (qr, kr) = (q4.remainder(), k4.remainder());
+                for (qv, kv) in q4.zip(k4) {
+                    for u in 0..4 {
+                        axpy8::<F>(&mut a[u], qv[u], &kv[u]);
                     }
-                    e += 4;
                 }
-                while e < dh {
-                    let at = e * n8 + jb * 8;
-                    axpy8::<F>(&mut a[0], qi[e], &kt[at..at + 8]);
-                    e += 1;
+                for (&qv, kv) in qr.iter().zip(kr) {
+                    axpy8::<F>(&mut a[0], qv, kv);
                 }
                 for (t, l) in lchunk.iter_mut().enumerate() {
                     *l = (a[0][t] + a[1][t]) + (a[2][t] + a[3][t]);
                 }
             }
             let qei = &qe[i * r..(i + 1) * r];
-            for (j, (l, c)) in logits
-                .iter_mut()
-                .zip(&rel.classes[i * n..(i + 1) * n])
-                .enumerate()
-            {
+            let cls = &rel.classes[i * n..(i + 1) * n];
+            for ((l, c), kej) in logits.iter_mut().zip(cls).zip(ke.chunks_exact(r)) {
                 let (c0, c1) = (usize::from(c[0]), usize::from(c[1]));
-                let kej = &ke[j * r..(j + 1) * r];
-                *l += qei[c0] + qei[c1] + kej[c0] + kej[c1];
+                // SAFETY: RelIndex::new checked every class < relations = r, and qei, kej
+                // both have length r.
+                *l += unsafe {
+                    qei.get_unchecked(c0)
+                        + qei.get_unchecked(c1)
+                        + kej.get_unchecked(c0)
+                        + kej.get_unchecked(c1)
+                };
             }
             let max = lanes_max(&logits[..n]);
             for l in logits.iter_mut() {
                 *l = fast_exp::<F>(*l - max);
             }
-            let inv = 1.0 / lanes_sum(&logits[..n]);
-            // Outputs, 8 head dimensions at a time (register accumulator), tail scalar.
+            let w = &logits[..n];
+            let inv = 1.0 / lanes_sum(w);
+            // Outputs: per block of 8 dims, keys unrolled by 4.
             let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
-            let full = dh / 8 * 8;
-            for c in (0..full).step_by(8) {
+            for (cb, dchunk) in dst.chunks_mut(8).enumerate() {
+                let vcol = &vb[cb * n..(cb + 1) * n];
                 let mut a = [[0f32; 8]; 4];
-                let w = &logits[..n];
-                let mut j = 0;
-                while j + 4 <= n {
-                    for (u, au) in a.iter_mut().enumerate() {
-                        let at = (j + u) * dh + c;
-                        axpy8::<F>(au, w[j + u], &v[at..at + 8]);
+                let (w4, v4) = (w.chunks_exact(4), vcol.chunks_exact(4));
+                let (wr, vr) = (w4.remainder(), v4.remainder());
+                for (wv, vv) in w4.zip(v4) {
+                    for u in 0..4 {
+                        axpy8::<F>(&mut a[u], wv[u], &vv[u]);
                     }
-                    j += 4;
                 }
-                while j < n {
-                    axpy8::<F>(&mut a[0], w[j], &v[j * dh + c..j * dh + c + 8]);
-                    j += 1;
+                for (&wv, vv) in wr.iter().zip(vr) {
+                    axpy8::<F>(&mut a[0], wv, vv);
                 }
-                for (t, o) in dst[c..c + 8].iter_mut().enumerate() {
+                for (t, o) in dchunk.iter_mut().enumerate() {
                     *o = ((a[0][t] + a[1][t]) + (a[2][t] + a[3][t])) * inv;
                 }
-            }
-            for (c, o) in dst.iter_mut().enumerate().skip(full) {
-                let sum: f32 = logits[..n]
-                    .iter()
-                    .enumerate()
-                    .map(|(j, &w)| w * v[j * dh + c])
-                    .sum();
-                *o = sum * inv;
             }
         }
     }
@@ -465,12 +479,12 @@ impl CustomOp1 for AttentionOp {
                 b * jm
             );
         }
-        if let Some(bad) = self
-            .rels
-            .iter()
-            .find(|x| x.n > jm || x.classes.len() != x.n * x.n)
-        {
-            candle_core::bail!("attention: relation table of {} nodes vs Jmax {jm}", bad.n);
+        if let Some(bad) = self.rels.iter().find(|x| x.n > jm || x.relations != r) {
+            candle_core::bail!(
+                "attention: relation table of {} nodes / {} classes vs Jmax {jm} / {r}",
+                bad.n,
+                bad.relations
+            );
         }
         let mut out = vec![0f32; b * jm * d];
         let work = |(row, o): (usize, &mut [f32])| {
