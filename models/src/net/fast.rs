@@ -397,23 +397,9 @@ fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: 
             ke[j * r..(j + 1) * r].copy_from_slice(&pj[keo..keo + r]);
         }
         for (i, qi) in q.chunks_exact(dh).enumerate() {
-            // Scores: per block of 8 keys, dims unrolled by 4 into independent accumulators.
+            // Scores: per block of 8 keys.
             for (jb, lchunk) in logits.chunks_exact_mut(8).enumerate() {
-                let kcol = &kb[jb * dh..(jb + 1) * dh];
-                let mut a = [[0f32; 8]; 4];
-                let (q4, k4) = (qi.chunks_exact(4), kcol.chunks_exact(4));
-                let (qr, kr) = (q4.remainder(), k4.remainder());
-                for (qv, kv) in q4.zip(k4) {
-                    for u in 0..4 {
-                        axpy8::<F>(&mut a[u], qv[u], &kv[u]);
-                    }
-                }
-                for (&qv, kv) in qr.iter().zip(kr) {
-                    axpy8::<F>(&mut a[0], qv, kv);
-                }
-                for (t, l) in lchunk.iter_mut().enumerate() {
-                    *l = (a[0][t] + a[1][t]) + (a[2][t] + a[3][t]);
-                }
+                lchunk.copy_from_slice(&weighted_blocks::<F>(qi, &kb[jb * dh..(jb + 1) * dh]));
             }
             let qei = &qe[i * r..(i + 1) * r];
             let cls = &rel.classes[i * n..(i + 1) * n];
@@ -434,27 +420,34 @@ fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: 
             }
             let w = &logits[..n];
             let inv = 1.0 / lanes_sum(w);
-            // Outputs: per block of 8 dims, keys unrolled by 4.
+            // Outputs: per block of 8 head dimensions.
             let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
             for (cb, dchunk) in dst.chunks_mut(8).enumerate() {
-                let vcol = &vb[cb * n..(cb + 1) * n];
-                let mut a = [[0f32; 8]; 4];
-                let (w4, v4) = (w.chunks_exact(4), vcol.chunks_exact(4));
-                let (wr, vr) = (w4.remainder(), v4.remainder());
-                for (wv, vv) in w4.zip(v4) {
-                    for u in 0..4 {
-                        axpy8::<F>(&mut a[u], wv[u], &vv[u]);
-                    }
-                }
-                for (&wv, vv) in wr.iter().zip(vr) {
-                    axpy8::<F>(&mut a[0], wv, vv);
-                }
-                for (t, o) in dchunk.iter_mut().enumerate() {
-                    *o = ((a[0][t] + a[1][t]) + (a[2][t] + a[3][t])) * inv;
+                let acc = weighted_blocks::<F>(w, &vb[cb * n..(cb + 1) * n]);
+                for (o, a) in dchunk.iter_mut().zip(acc) {
+                    *o = a * inv;
                 }
             }
         }
     }
+}
+
+/// `Σ_u s[u]·blocks[u]` over 8 lanes, with four independent accumulators so consecutive
+/// multiply-adds do not wait on each other.
+#[inline(always)]
+fn weighted_blocks<const F: bool>(s: &[f32], blocks: &[[f32; 8]]) -> [f32; 8] {
+    let mut a = [[0f32; 8]; 4];
+    let (s4, b4) = (s.chunks_exact(4), blocks.chunks_exact(4));
+    let (sr, br) = (s4.remainder(), b4.remainder());
+    for (sv, bv) in s4.zip(b4) {
+        for u in 0..4 {
+            axpy8::<F>(&mut a[u], sv[u], &bv[u]);
+        }
+    }
+    for (&sv, bv) in sr.iter().zip(br) {
+        axpy8::<F>(&mut a[0], sv, bv);
+    }
+    std::array::from_fn(|t| (a[0][t] + a[1][t]) + (a[2][t] + a[3][t]))
 }
 
 impl CustomOp1 for AttentionOp {
