@@ -226,6 +226,28 @@ impl PreparedPoseRig {
         self.norm.rest.len()
     }
 
+    /// Normalised rest positions of the nodes (the model's frame).
+    pub fn rest_normalised(&self) -> &[Vec3] {
+        &self.norm.rest
+    }
+
+    /// The rig's normaliser (scene frame ↔ model frame).
+    pub fn normalizer(&self) -> &crate::rig::normalize::Normalizer {
+        &self.norm.normalizer
+    }
+
+    /// The model-node positions of a pose given for every joint, in the normalised frame.
+    pub fn nodes_normalised(&self, pose: &[Vec3]) -> Vec<[f32; 3]> {
+        self.rig
+            .nodes
+            .iter()
+            .map(|&j| {
+                let p = pose.get(j).copied().unwrap_or(Vec3::ZERO);
+                self.norm.normalizer.to_model(p).to_array()
+            })
+            .collect()
+    }
+
     /// Approximate bytes held (for cache accounting).
     pub fn approx_bytes(&self) -> usize {
         self.net.tensor_bytes() + self.nodes() * 64

@@ -1,0 +1,285 @@
+//! `vips-eval`: scores a trained model on the dev split's held-out rig families, beside the
+//! baselines of DESIGN.md §7, and writes the table to a Markdown file.
+//!
+//! ```text
+//! vips-eval --model runs/dev/model --rigs ../shared/data/rigs --out models/EVAL.md
+//! ```
+//!
+//! Per held-out rig: FSD, precision/recall (k = 3), O_NN and raw bone-length error of 200
+//! samples against the rig's ground-truth frames; inversion error (Invert → re-sample, MPJPE in
+//! normalised units); edit quality (ProjectEdit from 1–3 handles taken from held-out GT poses,
+//! error of the other joints against GT, beside FABRIK from rest given the same handles).
+//! Everything runs through the same facade the server uses, on rigs imported from their files.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::Parser;
+use glam::Vec3;
+use models::data::split::Split;
+use models::data::{BuildOptions, load_or_build};
+use models::eval::{self, EvalRow};
+use models::pose_space::{Handle, JobOutput, JobRequest, PoseSpace, SamplerSpec};
+use models::rig::import::{ImportOptions, import_rig};
+
+/// Command-line options.
+#[derive(Parser, Debug)]
+#[command(about = "Evaluate a vips model on the held-out dev families")]
+struct Args {
+    /// Model folder (model.safetensors + model.json); the embedded default when absent.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The rigs folder (with MANIFEST.tsv).
+    #[arg(long, default_value = "../shared/data/rigs")]
+    rigs: PathBuf,
+    /// Dataset cache folder.
+    #[arg(long, default_value = "cache")]
+    cache: PathBuf,
+    /// Markdown output.
+    #[arg(long, default_value = "models/EVAL.md")]
+    out: PathBuf,
+    /// Sampler: ddpm or ddim.
+    #[arg(long, default_value = "ddpm")]
+    sampler: String,
+    /// DDIM steps (also used for inversion and edits).
+    #[arg(long, default_value_t = 25)]
+    steps: usize,
+    /// Samples per rig.
+    #[arg(long, default_value_t = 200)]
+    count: usize,
+    /// Edits per rig.
+    #[arg(long, default_value_t = 12)]
+    edits: usize,
+    /// Guidance strength for edits.
+    #[arg(long, default_value_t = 1.0)]
+    strength: f32,
+    /// Seed.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Threads for the tensor kernels.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    // SAFETY: set before any other thread starts.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    let space = match &args.model {
+        Some(dir) => PoseSpace::load_dir(dir)?,
+        None => PoseSpace::load_default()?,
+    };
+    let sigma = space.meta().sigma_p;
+    let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), false)?;
+    let sampler = match args.sampler.as_str() {
+        "ddpm" => SamplerSpec::Ddpm,
+        "ddim" => SamplerSpec::Ddim {
+            steps: args.steps,
+            eta: 0.0,
+        },
+        other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
+    };
+    let mut rows = Vec::new();
+    let mut edit_lines = Vec::new();
+    let started = std::time::Instant::now();
+    for (ri, rec) in ds.split(Split::Dev).enumerate() {
+        let bytes = std::fs::read(args.rigs.join(&rec.path))?;
+        let opts = ImportOptions {
+            skeleton_only_if_mesh_undecodable: true,
+            ..ImportOptions::default()
+        };
+        let rig = Arc::new(import_rig(&bytes, &rec.path, &opts).context(rec.path.clone())?);
+        let prepared = space.prepare(rig.clone())?;
+        let rest: Vec<[f32; 3]> = rec.rest.clone();
+        let parents = rec.parents.clone();
+        let gt: Vec<Vec<[f32; 3]>> = rec
+            .offsets
+            .iter()
+            .map(|f| {
+                f.iter()
+                    .zip(&rest)
+                    .map(|(o, r)| [r[0] + o[0], r[1] + o[1], r[2] + o[2]])
+                    .collect()
+            })
+            .collect();
+        let seed = args.seed.wrapping_add(ri as u64);
+        let t0 = std::time::Instant::now();
+        let JobOutput::Poses { poses } = space.run(
+            &prepared,
+            JobRequest::Sample {
+                count: args.count,
+                seed,
+                sampler,
+            },
+        )?
+        else {
+            anyhow::bail!("sample returned no poses");
+        };
+        let sample_s = t0.elapsed().as_secs_f64();
+        let generated: Vec<Vec<[f32; 3]>> =
+            poses.iter().map(|p| prepared.nodes_normalised(p)).collect();
+        let name = rec
+            .path
+            .rsplit('/')
+            .next()
+            .unwrap_or(&rec.path)
+            .trim_end_matches(".glb")
+            .to_string();
+        let scores = eval::score(&generated, &gt, &rest, &parents, seed)?;
+
+        // Inversion: invert up to 16 GT poses and re-sample them.
+        let picks = eval::subsample(&gt, 16, seed);
+        let inv_poses: Vec<Vec<Vec3>> = picks
+            .iter()
+            .map(|p| {
+                let nodes: Vec<Vec3> = p
+                    .iter()
+                    .map(|q| prepared.normalizer().from_model(Vec3::from_array(*q)))
+                    .collect();
+                models::rig::kinematics::joint_positions_from_nodes(&rig, &nodes)
+                    .map_err(|e| anyhow::anyhow!("{e}"))
+            })
+            .collect::<Result<_, _>>()?;
+        let JobOutput::Latents {
+            reconstruction_error,
+            ..
+        } = space.run(
+            &prepared,
+            JobRequest::Invert {
+                poses: inv_poses.clone(),
+                steps: args.steps,
+            },
+        )?
+        else {
+            anyhow::bail!("invert returned no latents");
+        };
+        let scale = prepared.normalizer().scale as f64;
+        let inv_err = reconstruction_error.iter().map(|e| *e as f64).sum::<f64>()
+            / reconstruction_error.len().max(1) as f64
+            * scale;
+        let mean_offset = gt
+            .iter()
+            .flat_map(|f| f.iter().zip(&rest))
+            .map(|(p, r)| (Vec3::from_array(*p) - Vec3::from_array(*r)).length() as f64)
+            .sum::<f64>()
+            / (gt.len() * rest.len()).max(1) as f64;
+
+        // Edits: 1–3 handles from held-out GT poses.
+        let (mut e_model, mut e_ik, mut e_rest, mut n_e) = (0f64, 0f64, 0f64, 0usize);
+        let edit_poses = eval::subsample(&gt, args.edits, seed ^ 0xED17);
+        for (k, pose) in edit_poses.iter().enumerate() {
+            let handles_n = 1 + k % 3;
+            let targets = eval::edit_targets(pose, &parents, handles_n, seed + k as u64)?;
+            let handles: Vec<Handle> = targets
+                .iter()
+                .map(|(node, t)| Handle {
+                    joint: rig.nodes[*node],
+                    target: prepared.normalizer().from_model(Vec3::from_array(*t)),
+                    weight: 1.0,
+                })
+                .collect();
+            let JobOutput::Edited { poses, .. } = space.run(
+                &prepared,
+                JobRequest::Edit {
+                    handles,
+                    pins: vec![],
+                    start: None,
+                    strength: args.strength,
+                    steps: args.steps,
+                    count: 1,
+                    seed: seed + k as u64,
+                },
+            )?
+            else {
+                anyhow::bail!("edit returned no poses");
+            };
+            let pred = prepared.nodes_normalised(&poses[0]);
+            let constrained: Vec<usize> = targets.iter().map(|t| t.0).collect();
+            let ik = eval::fabrik(&rest, &parents, &targets, 50)?;
+            e_model += eval::edit_error(&pred, pose, &constrained)?;
+            e_ik += eval::edit_error(&ik, pose, &constrained)?;
+            e_rest += eval::edit_error(&rest, pose, &constrained)?;
+            n_e += 1;
+        }
+        let n_e = n_e.max(1) as f64;
+        edit_lines.push(format!(
+            "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+            rec.family,
+            e_model / n_e,
+            e_ik / n_e,
+            e_rest / n_e,
+            inv_err,
+            mean_offset
+        ));
+        rows.push(EvalRow {
+            rig: name.clone(),
+            family: rec.family.clone(),
+            method: "vips".into(),
+            scores,
+            extra: vec![("sample_s".into(), sample_s)],
+        });
+        for (b, s) in eval::score_baselines(&rest, &parents, &gt, seed)? {
+            rows.push(EvalRow {
+                rig: name.clone(),
+                family: rec.family.clone(),
+                method: b.name().into(),
+                scores: s,
+                extra: vec![],
+            });
+        }
+        eprintln!(
+            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} vs ik {:.4} ({sample_s:.1} s)",
+            scores.fsd,
+            scores.precision,
+            scores.recall,
+            scores.o_nn,
+            scores.bone_err,
+            inv_err,
+            e_model / n_e,
+            e_ik / n_e
+        );
+    }
+    let mut md = String::new();
+    writeln!(md, "# vips evaluation on the held-out dev families\n")?;
+    writeln!(
+        md,
+        "Command: `vips-eval {}`\n",
+        std::env::args().skip(1).collect::<Vec<_>>().join(" ")
+    )?;
+    let meta = space.meta();
+    writeln!(
+        md,
+        "Model: {} {} ({} steps; σ_P {:.5}). Notes: {}\n",
+        meta.name, meta.version, meta.train_steps, sigma, meta.notes
+    )?;
+    writeln!(
+        md,
+        "Distribution metrics use 200 samples per rig against every ground-truth frame of that rig \
+         (normalised frame: bbox diagonal 1). FSD ratio = FSD ÷ min(gaussian, random-rotations) \
+         on the same rig; its mean is geometric. Wall time: {:.0} s.\n",
+        started.elapsed().as_secs_f64()
+    )?;
+    md.push_str(&eval::markdown_table(&rows));
+    writeln!(
+        md,
+        "\n## Edits and inversion\n\nEdit error: mean error of the unconstrained nodes against the \
+         held-out GT pose (normalised units), {} edits per rig with 1–3 handles; ProjectEdit \
+         (DDIM {} steps, strength {}), FABRIK from rest with the same handles, and the rest pose \
+         itself. Inversion: MPJPE of Invert → re-sample (DDIM {} steps) on 16 GT poses, beside \
+         the mean GT offset from rest for scale.\n",
+        args.edits, args.steps, args.strength, args.steps
+    )?;
+    writeln!(
+        md,
+        "| rig | family | ProjectEdit | FABRIK | rest | inversion MPJPE | mean GT offset |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|---|---|")?;
+    for l in &edit_lines {
+        writeln!(md, "{l}")?;
+    }
+    std::fs::write(&args.out, md)?;
+    eprintln!("wrote {}", args.out.display());
+    Ok(())
+}
