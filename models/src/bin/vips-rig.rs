@@ -256,7 +256,7 @@ fn manifest_checks(rig: &Rig) -> [(&'static str, String); 4] {
             }
             w.iter().filter(|&&b| b).count()
         })
-        .map_or(String::new(), |n| n.to_string());
+        .map_or("0".to_string(), |n| n.to_string());
     [
         ("joints", rig.joints.len().to_string()),
         ("weighted_joints", weighted),
@@ -386,23 +386,39 @@ fn check_row(
         .warnings
         .iter()
         .find(|w| w.code == "rest_ne_bind")
-        .and_then(|w| w.message.split("up to ").nth(1))
+        .and_then(|w| w.message.split("spread over ").nth(1))
         .and_then(|s| s.split('°').next())
         .map(str::to_string);
-    if quirk.is_some() != ours.is_some() {
-        out.push(format!(
-            "{}: rest_ne_bind manifest {quirk:?} import {ours:?}",
-            file.display()
-        ));
-    } else if let (Some(q), Some(o)) = (&quirk, &ours) {
-        let qd: f32 = q.trim_end_matches("deg").parse().unwrap_or(f32::NAN);
-        let od: f32 = o.parse().unwrap_or(f32::NAN);
-        if (qd - od).abs().is_nan() || (qd - od).abs() > 1.0 {
+    // rest_height: the mesh's y extent after skinning at the nodes' default transforms. It
+    // should match our rest mesh wherever the defaults are the bind pose.
+    if let (Some(m), Some(h)) = (
+        &rig.mesh,
+        row.get("rest_height").and_then(|h| h.parse::<f32>().ok()),
+    ) {
+        let (lo, hi) = bbox(m.positions.iter().copied());
+        let ours = hi.y - lo.y;
+        if (ours - h).abs() > 0.02 * h.max(1e-6) {
+            let posed = rig.warnings.iter().any(|w| w.code == "rest_ne_bind");
             out.push(format!(
-                "{}: rest_ne_bind manifest {q} import {o}°",
-                file.display()
+                "{}: rest_height manifest {h:.3} import {ours:.3}{}",
+                file.display(),
+                if posed { " (rest_ne_bind: the defaults are posed)" } else { "" }
             ));
         }
+    }
+    // The MANIFEST tags rest_ne_bind from about 1°; no tag and no warning both read as 0°.
+    let deg = |v: &Option<String>| {
+        v.as_deref()
+            .map_or(Some(0.0), |x| x.trim_end_matches("deg").parse::<f32>().ok())
+    };
+    match (deg(&quirk), deg(&ours)) {
+        (Some(q), Some(o)) if (q - o).abs() <= 1.5 => {}
+        _ => out.push(format!(
+            "{}: rest_ne_bind spread manifest {} import {}",
+            file.display(),
+            quirk.as_deref().unwrap_or("none"),
+            ours.map_or("none".to_string(), |o| format!("{o}deg"))
+        )),
     }
 }
 

@@ -109,9 +109,11 @@ pub fn import_rig(bytes: &[u8], name: &str, opts: &ImportOptions) -> Result<Rig,
         });
     }
     let skin = choose_skin(&doc, &scene, opts.skin)?;
-    let bind_frame = bind_frame(&doc, &scene, skin)?;
+    let (bind_frame, frame_warning) =
+        skeleton::choose_bind_frame(&doc, &scene, skin, bind_frame(&doc, &scene, skin)?)?;
     let skel = skeleton::build(&doc, &scene, skin, bind_frame)?;
     let mut warnings = Warnings::default();
+    warnings.0.extend(frame_warning);
     let limits = mesh::Limits {
         max_vertices: opts.max_vertices,
         max_indices: opts.max_vertices.saturating_mul(INDICES_PER_VERTEX),
@@ -298,9 +300,9 @@ fn choose_skin(
     Ok(best)
 }
 
-/// The frame the skin's inverse bind matrices are relative to, expressed in the scene: the
-/// world matrix of the skin's largest skinned mesh node (DESIGN.md §2). A skin without a mesh
-/// node falls back to the world matrix of its first root joint's parent (the armature).
+/// DESIGN.md §2's frame for the skin's inverse bind matrices: the world matrix of the skin's
+/// largest skinned mesh node; for a skin without a mesh node, the world matrix of its first
+/// root joint's parent (the armature). [`skeleton::choose_bind_frame`] checks it.
 fn bind_frame(doc: &Document, scene: &Scene, skin: usize) -> Result<Mat4, ImportError> {
     let mesh_node = skinned_vertices(doc)?
         .into_iter()

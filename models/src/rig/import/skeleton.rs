@@ -215,6 +215,74 @@ pub(crate) fn build(
     })
 }
 
+/// Whether a rest world matrix agrees with a joint's default (FK) world matrix, within the
+/// tolerances of the `rest_ne_bind` check; `size` is the skeleton's size.
+fn agrees(rest: &Mat4, fk: &Mat4, size: f32) -> bool {
+    angle_deg(rest, fk) <= REST_ANGLE_TOL_DEG
+        && (rest.w_axis.truncate() - fk.w_axis.truncate()).length() <= REST_POS_TOL * size
+}
+
+/// Chooses the bind frame C of skin `skin` (rest_world = C · IBM⁻¹).
+///
+/// `primary` is DESIGN.md §2's choice, the skinned mesh node's world matrix (the armature for a
+/// mesh-less skin). Exporters do not all agree on the frame of the inverse bind matrices, so
+/// the candidates are `primary` and, for every joint k, world_default(k) · IBM_k (the frame in
+/// which joint k's default transform is its bind transform). A candidate replaces `primary`
+/// only when `primary` makes at most half of the skin's joints agree with their defaults and
+/// the candidate makes more than half agree (the most of all candidates). On the
+/// Quaternius files the two coincide; on KayKit's the IBMs are relative to the scene and the
+/// mesh node's +90° X would rotate the whole rest pose away from the clips.
+pub(crate) fn choose_bind_frame(
+    doc: &Document,
+    scene: &Scene,
+    skin: usize,
+    primary: Mat4,
+) -> Result<(Mat4, Option<Warning>), ImportError> {
+    let slots = skin_joints(doc, skin, scene.parent.len())?;
+    let ibm = inverse_binds(doc, skin, slots.len())?;
+    let inv: Vec<Mat4> = ibm.iter().map(|m| m.inverse()).collect();
+    let fk: Vec<Mat4> = slots.iter().map(|&j| scene.world[j]).collect();
+    let (lo, hi) = fk.iter().fold(
+        (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+        |(lo, hi), m| (lo.min(m.w_axis.truncate()), hi.max(m.w_axis.truncate())),
+    );
+    let size = (hi - lo).length().max(f32::MIN_POSITIVE);
+    let score = |c: &Mat4| {
+        inv.iter()
+            .zip(&fk)
+            .filter(|(i, f)| agrees(&(*c * **i), f, size))
+            .count()
+    };
+    let primary_score = score(&primary);
+    let mut best = (primary_score, primary, None);
+    // The primary frame stands unless it explains at most half of the joints.
+    if 2 * primary_score <= slots.len() {
+        for (k, b) in ibm.iter().enumerate() {
+            let c = fk[k] * *b;
+            if !c.is_finite() || !invertible(&c) {
+                continue;
+            }
+            let sc = score(&c);
+            // Only a majority overrides it: on posed files a few joints agreeing by chance say
+            // nothing about the frame.
+            if sc > best.0 && 2 * sc > slots.len() {
+                best = (sc, c, Some(k));
+            }
+        }
+    }
+    let warning = best.2.map(|k| Warning {
+        code: "bind_frame_from_joints".into(),
+        message: format!(
+            "the skinned mesh node's world matrix maps {primary_score} of skin {skin}'s {} joints onto their default transforms; the bind frame of joint {} ({}) maps {}, so the rest pose and mesh use that frame",
+            slots.len(),
+            slots[k],
+            joint_name(doc, slots[k]),
+            best.0
+        ),
+    });
+    Ok((best.1, warning))
+}
+
 /// Degrees of rotation between the rotation parts of two affine matrices (scale removed).
 pub(crate) fn angle_deg(a: &Mat4, b: &Mat4) -> f32 {
     let (_, qa, _) = a.to_scale_rotation_translation();
@@ -244,7 +312,15 @@ pub(crate) fn rest_vs_defaults(joints: &[Joint], scene: &Scene) -> Option<Warnin
     let diag = (hi - lo).length().max(f32::MIN_POSITIVE);
     let mut worst_angle = (0.0f32, None::<&Joint>);
     let mut worst_pos = (0.0f32, None::<&Joint>);
+    // The spread of the bind offsets D = FK · rest⁻¹ relative to the first model node: the
+    // shared MANIFEST's rest_ne_bind measure (blind to an offset that all joints share).
+    let offset = |j: &Joint| scene.world[j.node] * j.rest_world.inverse();
+    let reference = considered.first().map(|j| offset(j));
+    let mut spread = 0.0f32;
     for j in considered {
+        if let Some(r) = &reference {
+            spread = spread.max(angle_deg(&offset(j), r));
+        }
         let fk = scene.world[j.node];
         let a = angle_deg(&j.rest_world, &fk);
         if a > worst_angle.0 {
@@ -262,11 +338,12 @@ pub(crate) fn rest_vs_defaults(joints: &[Joint], scene: &Scene) -> Option<Warnin
     Some(Warning {
         code: "rest_ne_bind".into(),
         message: format!(
-            "the nodes' default transforms differ from the bind pose (inverse bind matrices): up to {:.1}° at {}, and up to {:.1}% of the skeleton size in position at {}; the rest pose follows the bind pose",
+            "the nodes' default transforms differ from the bind pose (inverse bind matrices): up to {:.1}° at {}, and up to {:.1}% of the skeleton size in position at {}; the joints' bind offsets spread over {:.1}°; the rest pose follows the bind pose",
             worst_angle.0,
             who(worst_angle.1),
             worst_pos.0 * 100.0,
-            who(worst_pos.1)
+            who(worst_pos.1),
+            spread
         ),
     })
 }
