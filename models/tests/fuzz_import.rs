@@ -12,6 +12,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use import_util::*;
 use models::rig::import::{ImportOptions, import_rig};
+use models::rig::procedural::{self, Creature};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -21,7 +22,7 @@ const SEED: u64 = 0x5EED_2026;
 const CASES: usize = 12_000;
 
 /// Valid inputs to mutate: the reference rig and variants that reach other code paths, each as
-/// GLB and as JSON with a data: URI.
+/// GLB and as JSON with a data: URI, and two procedural creatures as the exporter writes them.
 fn seeds() -> Vec<Vec<u8>> {
     let mut variants = vec![reference_rig()];
 
