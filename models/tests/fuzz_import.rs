@@ -59,10 +59,15 @@ fn seeds() -> Vec<Vec<u8>> {
         .push(json!({"name": "Gun", "mesh": 2, "matrix": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0.5,1]}));
     variants.push(multi);
 
-    variants
+    let mut out: Vec<Vec<u8>> = variants
         .iter()
         .flat_map(|g| [g.to_glb(), g.to_json()])
-        .collect()
+        .collect();
+    // Exporter-written procedural creatures (the smallest two, to keep cases fast).
+    for kind in [Creature::Snake, Creature::Bird] {
+        out.push(procedural::glb(kind, 1).expect("procedural export"));
+    }
+    out
 }
 
 /// Byte values that tend to hit edge cases in lengths, counts and floats.

@@ -19,9 +19,17 @@ fn procedural_creatures_round_trip_through_glb() {
         let name = kind.name();
         assert_eq!(rig.joints.len(), want.joints.len(), "{name}");
         for (a, b) in rig.joints.iter().zip(&want.joints) {
-            assert_eq!((a.node, &a.name, a.parent), (b.node, &b.name, b.parent), "{name}");
+            assert_eq!(
+                (a.node, &a.name, a.parent),
+                (b.node, &b.name, b.parent),
+                "{name}"
+            );
             assert_eq!(a.is_node, b.is_node, "{name} {}", a.name);
-            assert!(a.rest_world.abs_diff_eq(b.rest_world, 1e-4), "{name} {}", a.name);
+            assert!(
+                a.rest_world.abs_diff_eq(b.rest_world, 1e-4),
+                "{name} {}",
+                a.name
+            );
             assert!(a.pre.abs_diff_eq(b.pre, 1e-4), "{name} {} pre", a.name);
         }
         assert_eq!(rig.nodes, want.nodes, "{name}");
@@ -70,7 +78,13 @@ fn procedural_creatures_round_trip_through_glb() {
 }
 
 fn bbox_diag(p: &[Vec3]) -> f32 {
-    let lo = p.iter().copied().fold(Vec3::splat(f32::INFINITY), Vec3::min);
-    let hi = p.iter().copied().fold(Vec3::splat(f32::NEG_INFINITY), Vec3::max);
+    let lo = p
+        .iter()
+        .copied()
+        .fold(Vec3::splat(f32::INFINITY), Vec3::min);
+    let hi = p
+        .iter()
+        .copied()
+        .fold(Vec3::splat(f32::NEG_INFINITY), Vec3::max);
     (hi - lo).length()
 }

@@ -3,7 +3,7 @@
 //! in [`ImportError::Accessor`] or [`ImportError::BufferView`], never in a panic.
 
 use super::container::Document;
-use super::error::ImportError;
+use super::error::{ImportError, lookup};
 use super::json::Accessor;
 
 /// Component type codes (glTF `componentType`).
@@ -74,15 +74,7 @@ pub(crate) fn get<'d>(
     index: usize,
     what: &str,
 ) -> Result<&'d Accessor, ImportError> {
-    doc.root
-        .accessors
-        .get(index)
-        .ok_or_else(|| ImportError::BadReference {
-            what: what.to_string(),
-            kind: "accessor",
-            index,
-            len: doc.root.accessors.len(),
-        })
+    lookup(&doc.root.accessors, index, "accessor", || what.to_string())
 }
 
 /// The accessor's element count without decoding it.
@@ -131,25 +123,12 @@ fn view_bytes<'d>(
     view: usize,
     what: &str,
 ) -> Result<(&'d [u8], Option<u64>), ImportError> {
-    let v = doc
-        .root
-        .buffer_views
-        .get(view)
-        .ok_or_else(|| ImportError::BadReference {
-            what: what.to_string(),
-            kind: "bufferView",
-            index: view,
-            len: doc.root.buffer_views.len(),
-        })?;
-    let buf = doc
-        .buffers
-        .get(v.buffer)
-        .ok_or_else(|| ImportError::BadReference {
-            what: format!("bufferView {view}"),
-            kind: "buffer",
-            index: v.buffer,
-            len: doc.buffers.len(),
-        })?;
+    let v = lookup(&doc.root.buffer_views, view, "bufferView", || {
+        what.to_string()
+    })?;
+    let buf = lookup(&doc.buffers, v.buffer, "buffer", || {
+        format!("bufferView {view}")
+    })?;
     let end = v.byte_offset.checked_add(v.byte_length);
     match end {
         Some(end) if end <= buf.len() as u64 => {

@@ -9,7 +9,7 @@ use glam::{Mat4, Quat, Vec3};
 
 use super::accessor;
 use super::container::Document;
-use super::error::ImportError;
+use super::error::{ImportError, lookup};
 use super::scene::{Scene, unit_quat};
 use super::warn::Warnings;
 use crate::rig::types::{Clip, Joint, Trs};
@@ -148,15 +148,9 @@ fn decode_channel(
             len: node_count,
         });
     }
-    let sampler = anim
-        .samplers
-        .get(ch.sampler)
-        .ok_or_else(|| ImportError::BadReference {
-            what: format!("animation {ai} channel {ci}"),
-            kind: "sampler",
-            index: ch.sampler,
-            len: anim.samplers.len(),
-        })?;
+    let sampler = lookup(&anim.samplers, ch.sampler, "sampler", || {
+        format!("animation {ai} channel {ci}")
+    })?;
     let interp = match sampler.interpolation.as_deref() {
         None | Some("LINEAR") => Interp::Linear,
         Some("STEP") => Interp::Step,

@@ -240,3 +240,19 @@ pub enum ImportError {
         reason: String,
     },
 }
+
+/// `items[index]`, or [`ImportError::BadReference`] naming the referrer (`what`, built only on
+/// failure) and the kind of object referred to.
+pub(crate) fn lookup<'a, T>(
+    items: &'a [T],
+    index: usize,
+    kind: &'static str,
+    what: impl FnOnce() -> String,
+) -> Result<&'a T, ImportError> {
+    items.get(index).ok_or_else(|| ImportError::BadReference {
+        what: what(),
+        kind,
+        index,
+        len: items.len(),
+    })
+}

@@ -17,7 +17,7 @@ use glam::{Mat3, Mat4, Vec3};
 
 use super::accessor;
 use super::container::Document;
-use super::error::ImportError;
+use super::error::{ImportError, lookup};
 use super::scene::Scene;
 use super::skeleton;
 use super::warn::Warnings;
@@ -100,14 +100,9 @@ fn bindings(
         let Some(mesh) = nodes[node].mesh else {
             continue;
         };
-        if mesh >= doc.root.meshes.len() {
-            return Err(ImportError::BadReference {
-                what: format!("node {node} mesh"),
-                kind: "mesh",
-                index: mesh,
-                len: doc.root.meshes.len(),
-            });
-        }
+        lookup(&doc.root.meshes, mesh, "mesh", || {
+            format!("node {node} mesh")
+        })?;
         if let Some(s) = nodes[node].skin {
             let slots = skeleton::skin_joints(doc, s, nodes.len())?;
             let rig: Option<Vec<u16>> = slots

@@ -227,24 +227,12 @@ fn skinned_vertices(doc: &Document) -> Result<Vec<(usize, usize, usize)>, Import
         let (Some(mesh), Some(skin)) = (n.mesh, n.skin) else {
             continue;
         };
-        if skin >= doc.root.skins.len() {
-            return Err(ImportError::BadReference {
-                what: format!("node {node} skin"),
-                kind: "skin",
-                index: skin,
-                len: doc.root.skins.len(),
-            });
-        }
-        let m = doc
-            .root
-            .meshes
-            .get(mesh)
-            .ok_or_else(|| ImportError::BadReference {
-                what: format!("node {node} mesh"),
-                kind: "mesh",
-                index: mesh,
-                len: doc.root.meshes.len(),
-            })?;
+        error::lookup(&doc.root.skins, skin, "skin", || {
+            format!("node {node} skin")
+        })?;
+        let m = error::lookup(&doc.root.meshes, mesh, "mesh", || {
+            format!("node {node} mesh")
+        })?;
         let mut verts = 0usize;
         for (p, prim) in m.primitives.iter().enumerate() {
             if let (Some(&pos), true) = (
