@@ -8,6 +8,7 @@
 //!   vertex_count and clips are checked against the import and mismatches listed.
 
 use std::collections::HashMap;
+use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -178,46 +179,55 @@ fn summarize(rig: &Rig) -> Summary {
     }
 }
 
-fn print_summary(s: &Summary) {
-    println!("rig {}", s.name);
-    println!(
+fn print_summary(out: &mut impl Write, s: &Summary) -> io::Result<()> {
+    writeln!(out, "rig {}", s.name)?;
+    writeln!(
+        out,
         "joints {} (roots {}), model nodes {}, dropped control bones {}",
         s.joints,
         s.roots,
         s.model_nodes,
         s.dropped_control_bones.len()
-    );
-    println!("hierarchy ([glTF node] name):");
+    )?;
+    writeln!(out, "hierarchy ([glTF node] name):")?;
     for l in &s.hierarchy {
-        println!("  {l}");
+        writeln!(out, "  {l}")?;
     }
     if !s.dropped_control_bones.is_empty() {
-        println!(
+        writeln!(
+            out,
             "dropped control bones: {}",
             s.dropped_control_bones.join(", ")
-        );
+        )?;
     }
-    println!("mesh: {} vertices, {} triangles", s.vertices, s.triangles);
-    println!(
+    writeln!(
+        out,
+        "mesh: {} vertices, {} triangles",
+        s.vertices, s.triangles
+    )?;
+    writeln!(
+        out,
         "clips: {} ({} frames in all)",
         s.clips.len(),
         s.total_frames
-    );
+    )?;
     for (name, frames) in &s.clips {
-        println!("  {name}: {frames} frames");
+        writeln!(out, "  {name}: {frames} frames")?;
     }
     let f = |v: [f32; 3]| format!("({:.3}, {:.3}, {:.3})", v[0], v[1], v[2]);
-    println!(
+    writeln!(
+        out,
         "rest bbox {} .. {}, height {:.3}: units {}",
         f(s.rest_bbox_min),
         f(s.rest_bbox_max),
         s.rest_height,
         s.units_guess
-    );
-    println!("warnings: {}", s.warnings.len());
+    )?;
+    writeln!(out, "warnings: {}", s.warnings.len())?;
     for (code, msg) in &s.warnings {
-        println!("  {code}: {msg}");
+        writeln!(out, "  {code}: {msg}")?;
     }
+    Ok(())
 }
 
 fn collect(paths: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
@@ -291,19 +301,24 @@ fn manifest_checks(rig: &Rig) -> [(&'static str, String); 4] {
     ]
 }
 
-fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) -> ExitCode {
+fn inspect_all(
+    out: &mut impl Write,
+    paths: &[PathBuf],
+    args: &ImportArgs,
+    manifest: Option<&Path>,
+) -> io::Result<ExitCode> {
     let files = match collect(paths) {
         Ok(f) => f,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::FAILURE;
+            return Ok(ExitCode::FAILURE);
         }
     };
     let manifest = match manifest.map(read_manifest).transpose() {
         Ok(m) => m,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::FAILURE;
+            return Ok(ExitCode::FAILURE);
         }
     };
     let opts = args.options();
@@ -316,7 +331,7 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
         let bytes = match std::fs::read(f) {
             Ok(b) => b,
             Err(e) => {
-                println!("FAIL  {}: cannot read: {e}", f.display());
+                writeln!(out, "FAIL  {}: cannot read: {e}", f.display())?;
                 failed.push((f.display().to_string(), e.to_string()));
                 continue;
             }
@@ -336,7 +351,8 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
                     warned += 1;
                     "WARN"
                 };
-                println!(
+                writeln!(
+                    out,
                     "{status}  {}: joints {} nodes {} verts {} clips {} frames {} height {:.2}{}",
                     f.display(),
                     s.joints,
@@ -350,39 +366,40 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
                     } else {
                         format!(" [{}]", codes.join(","))
                     }
-                );
+                )?;
                 if let Some(m) = &manifest {
                     check_row(f, m, &rig, &mut mismatches);
                 }
             }
             Err(e) => {
-                println!("FAIL  {}: {e}", f.display());
+                writeln!(out, "FAIL  {}: {e}", f.display())?;
                 failed.push((f.display().to_string(), e.to_string()));
             }
         }
     }
-    println!();
-    println!(
+    writeln!(out)?;
+    writeln!(
+        out,
         "{} files in {:.2} s: {clean} clean, {warned} with warnings, {} failed",
         files.len(),
         t0.elapsed().as_secs_f64(),
         failed.len()
-    );
+    )?;
     let mut codes: Vec<_> = warning_codes.into_iter().collect();
     codes.sort();
     for (c, n) in codes {
-        println!("  warning {c}: {n} files");
+        writeln!(out, "  warning {c}: {n} files")?;
     }
     for (f, e) in &failed {
-        println!("  failed {f}: {e}");
+        writeln!(out, "  failed {f}: {e}")?;
     }
     if manifest.is_some() {
-        println!("manifest mismatches: {}", mismatches.len());
+        writeln!(out, "manifest mismatches: {}", mismatches.len())?;
         for m in &mismatches {
-            println!("  {m}");
+            writeln!(out, "  {m}")?;
         }
     }
-    ExitCode::SUCCESS
+    Ok(ExitCode::SUCCESS)
 }
 
 fn check_row(
@@ -455,42 +472,54 @@ fn check_row(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match cli.cmd {
-        Cmd::Inspect { file, import, json } => {
-            let bytes = match std::fs::read(&file) {
-                Ok(b) => b,
-                Err(e) => {
-                    eprintln!("error: {}: {e}", file.display());
-                    return ExitCode::FAILURE;
-                }
-            };
-            let name = file.file_stem().and_then(|s| s.to_str()).unwrap_or("rig");
-            match import_rig(&bytes, name, &import.options()) {
-                Ok(rig) => {
-                    let s = summarize(&rig);
-                    if json {
-                        match serde_json::to_string_pretty(&s) {
-                            Ok(j) => println!("{j}"),
-                            Err(e) => {
-                                eprintln!("error: {e}");
-                                return ExitCode::FAILURE;
-                            }
-                        }
-                    } else {
-                        print_summary(&s);
-                    }
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("error: {}: {e}", file.display());
-                    ExitCode::FAILURE
-                }
-            }
-        }
+    let mut out = io::stdout().lock();
+    let result = match cli.cmd {
+        Cmd::Inspect { file, import, json } => inspect(&mut out, &file, &import, json),
         Cmd::InspectAll {
             paths,
             import,
             manifest,
-        } => inspect_all(&paths, &import, manifest.as_deref()),
+        } => inspect_all(&mut out, &paths, &import, manifest.as_deref()),
+    };
+    match result {
+        Ok(code) => code,
+        // A closed pipe (`| head`) is not an error of ours.
+        Err(e) if e.kind() == io::ErrorKind::BrokenPipe => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn inspect(
+    out: &mut impl Write,
+    file: &Path,
+    import: &ImportArgs,
+    json: bool,
+) -> io::Result<ExitCode> {
+    let bytes = match std::fs::read(file) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: {}: {e}", file.display());
+            return Ok(ExitCode::FAILURE);
+        }
+    };
+    let name = file.file_stem().and_then(|s| s.to_str()).unwrap_or("rig");
+    match import_rig(&bytes, name, &import.options()) {
+        Ok(rig) => {
+            let s = summarize(&rig);
+            if json {
+                serde_json::to_writer_pretty(&mut *out, &s)?;
+                writeln!(out)?;
+            } else {
+                print_summary(out, &s)?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", file.display());
+            Ok(ExitCode::FAILURE)
+        }
     }
 }
