@@ -391,3 +391,46 @@ fn unweighted_joint_between_weighted_ones_is_skipped_in_node_parents() {
     assert_eq!(node_joints, vec![HIPS, HEAD]);
     assert_eq!(rig.node_parents, vec![None, Some(0)]);
 }
+
+#[test]
+fn the_skin_covering_most_vertices_is_chosen() {
+    let mut g = reference_rig();
+    // Skin 1 over a separate two-joint chain with 12 vertices beats skin 0's 10.
+    g.nodes[ARMATURE]["children"] = json!([HIPS, BODY, 6, 8]);
+    g.nodes.push(json!({"name": "TailBase", "children": [7]}));
+    g.nodes
+        .push(json!({"name": "TailTip", "translation": [0.0, 1.0, 0.0]}));
+    let pos: Vec<f32> = (0..12).flat_map(|k| [k as f32 * 0.1, 0.0, 0.0]).collect();
+    let pos = g.push_f32(&pos, "VEC3");
+    let jn = g.push_u8(&[0u8, 0, 0, 0].repeat(12), "VEC4", false);
+    let wt = g.push_f32(&[1.0f32, 0.0, 0.0, 0.0].repeat(12), "VEC4");
+    g.meshes.push(
+        json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jn, "WEIGHTS_0": wt}}]}),
+    );
+    g.nodes.push(json!({"name": "Tail", "mesh": 1, "skin": 1}));
+    g.skins.push(json!({"joints": [6, 7]}));
+    let rig = import(&g);
+    let nodes: Vec<usize> = rig.joints.iter().map(|j| j.node).collect();
+    assert_eq!(nodes, vec![6, 7]);
+    assert_eq!(rig.mesh.as_ref().unwrap().positions.len(), 12);
+    assert!(rig.warnings.iter().any(|w| w.code == "other_skin_ignored"));
+    // Skin 0 is still available on request.
+    let opts = ImportOptions {
+        skin: Some(0),
+        ..ImportOptions::default()
+    };
+    assert_eq!(
+        import_rig(&g.to_json(), "t", &opts).unwrap().joints.len(),
+        4
+    );
+}
+
+#[test]
+fn an_invalid_skin_skeleton_field_is_ignored() {
+    // SKIN_SKELETON_INVALID: `skeleton` names a node that is not a common root of the joints.
+    let mut g = reference_rig();
+    g.skins[0]["skeleton"] = json!(BODY);
+    let rig = import(&g);
+    assert_eq!(rig.joints, import(&reference_rig()).joints);
+    assert!(rig.warnings.is_empty(), "{:?}", rig.warnings);
+}
