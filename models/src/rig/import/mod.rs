@@ -9,8 +9,11 @@
 //!   nearest joint ancestors, and the non-joint nodes in between become [`Joint::pre`].
 //!   `skin.skeleton` is not used (13 shared files set it wrongly).
 //! - **Rest pose** from the inverse bind matrices, in the scene frame:
-//!   rest_world = world(skinned mesh node) · IBM⁻¹. A `rest_ne_bind` warning reports how far
-//!   the nodes' default transforms are from it.
+//!   rest_world = C · IBM⁻¹ with C = world(skinned mesh node) (DESIGN.md §2), unless that frame
+//!   fits at most half of the joints' default transforms and a joint's own bind frame fits more
+//!   than half (KayKit's scene-relative IBMs; `bind_frame_from_joints` warning; see
+//!   `skeleton::choose_bind_frame`). A `rest_ne_bind` warning reports how far the nodes'
+//!   default transforms are from the rest pose.
 //! - **Mesh**: every primitive of every mesh node bound to the chosen skin or to another skin
 //!   whose joints are all joints of it (modular characters bind each part with its own skin
 //!   over one joint set), plus rigid mesh nodes under a joint, weight 1 on that joint.
@@ -26,10 +29,12 @@
 //! is refused with [`ImportError::Draco`], which names the extension, the mesh and the
 //! primitive; with [`ImportOptions::skeleton_only_if_mesh_undecodable`] it imports instead as a
 //! skeleton-only rig (skeleton, rest pose and clips are not compressed), with a
-//! `mesh_undecodable` warning. Why: the only pure-Rust decoder is an alpha release that would
-//! bring in an unvetted bitstream parser (and a kd-tree crate) for 12 of the shared files; the
-//! clips of those files stay usable as training data through the skeleton-only path, and a rig
-//! uploaded for serving needs its real mesh, so it gets a clear refusal instead.
+//! `mesh_undecodable` warning. Why: the only pure-Rust decoder (`draco-oxide-decoder`) is an
+//! alpha release whose bitstream parser uses `unsafe` internally, and this importer parses
+//! untrusted uploads for a network service, where a memory-safety bug cannot be caught; it
+//! would serve 12 of the 177 shared files. Their clips stay usable as training data through the
+//! skeleton-only path (skins, IBMs and animations are not compressed), and a rig uploaded for
+//! serving needs its real mesh, so it gets a clear refusal instead.
 
 mod accessor;
 mod animation;
