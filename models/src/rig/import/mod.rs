@@ -6,7 +6,7 @@
 //! What it builds (DESIGN.md §2 is the contract):
 //! - **Skeleton** from one skin (the one covering the most vertices, or
 //!   [`ImportOptions::skin`]): joints keep their glTF node index and name, parents are the
-//!   nearest joint ancestors, and the non-joint nodes in between become [`Joint::pre`].
+//!   nearest joint ancestors, and the non-joint nodes in between become [`crate::rig::Joint::pre`].
 //!   `skin.skeleton` is not used (13 shared files set it wrongly).
 //! - **Rest pose** from the inverse bind matrices, in the scene frame:
 //!   rest_world = C · IBM⁻¹ with C = world(skinned mesh node) (DESIGN.md §2), unless that frame
