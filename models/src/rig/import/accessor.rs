@@ -3,7 +3,7 @@
 //! in [`ImportError::Accessor`] or [`ImportError::BufferView`], never in a panic.
 
 use super::container::Document;
-use super::error::ImportError;
+use super::error::{ImportError, lookup};
 use super::json::Accessor;
 
 /// Component type codes (glTF `componentType`).
@@ -74,15 +74,7 @@ pub(crate) fn get<'d>(
     index: usize,
     what: &str,
 ) -> Result<&'d Accessor, ImportError> {
-    doc.root
-        .accessors
-        .get(index)
-        .ok_or_else(|| ImportError::BadReference {
-            what: what.to_string(),
-            kind: "accessor",
-            index,
-            len: doc.root.accessors.len(),
-        })
+    lookup(&doc.root.accessors, index, "accessor", || what.to_string())
 }
 
 /// The accessor's element count without decoding it.
@@ -131,25 +123,12 @@ fn view_bytes<'d>(
     view: usize,
     what: &str,
 ) -> Result<(&'d [u8], Option<u64>), ImportError> {
-    let v = doc
-        .root
-        .buffer_views
-        .get(view)
-        .ok_or_else(|| ImportError::BadReference {
-            what: what.to_string(),
-            kind: "bufferView",
-            index: view,
-            len: doc.root.buffer_views.len(),
-        })?;
-    let buf = doc
-        .buffers
-        .get(v.buffer)
-        .ok_or_else(|| ImportError::BadReference {
-            what: format!("bufferView {view}"),
-            kind: "buffer",
-            index: v.buffer,
-            len: doc.buffers.len(),
-        })?;
+    let v = lookup(&doc.root.buffer_views, view, "bufferView", || {
+        what.to_string()
+    })?;
+    let buf = lookup(&doc.buffers, v.buffer, "buffer", || {
+        format!("bufferView {view}")
+    })?;
     let end = v.byte_offset.checked_add(v.byte_length);
     match end {
         Some(end) if end <= buf.len() as u64 => {
@@ -250,7 +229,9 @@ pub(crate) fn read(doc: &Document, index: usize, what: &str) -> Result<Values, I
         }
     }
     if let Some(sp) = &a.sparse {
-        apply_sparse(doc, index, a, sp, &offsets, elem, csize, normalized, &mut data)?;
+        apply_sparse(
+            doc, index, a, sp, &offsets, elem, csize, normalized, &mut data,
+        )?;
     }
     Ok(Values {
         data,
@@ -439,7 +420,10 @@ mod tests {
         );
         let doc = parse(&json).unwrap();
         let e = read(&doc, 0, "test").err().unwrap();
-        assert!(matches!(e, ImportError::Accessor { accessor: 0, ref reason } if reason.contains("overrun")), "{e}");
+        assert!(
+            matches!(e, ImportError::Accessor { accessor: 0, ref reason } if reason.contains("overrun")),
+            "{e}"
+        );
 
         let json = doc_with(
             r#"{"bufferView":0,"componentType":5126,"count":1,"type":"VEC3"}"#,
@@ -447,7 +431,10 @@ mod tests {
             &[0u8; 24],
         );
         let e = read(&parse(&json).unwrap(), 0, "test").err().unwrap();
-        assert!(matches!(e, ImportError::BufferView { view: 0, ref reason } if reason.contains("byteStride")), "{e}");
+        assert!(
+            matches!(e, ImportError::BufferView { view: 0, ref reason } if reason.contains("byteStride")),
+            "{e}"
+        );
 
         let json = doc_with(
             r#"{"bufferView":0,"componentType":5126,"count":1,"type":"SCALAR"}"#,
@@ -497,6 +484,9 @@ mod tests {
         let (offsets, elem) = element_layout(9, 3, 1);
         assert_eq!(elem, 12);
         assert_eq!(offsets, vec![0, 1, 2, 4, 5, 6, 8, 9, 10]);
-        assert_eq!(element_layout(16, 4, 4), ((0..16).map(|k| k * 4).collect(), 64));
+        assert_eq!(
+            element_layout(16, 4, 4),
+            ((0..16).map(|k| k * 4).collect(), 64)
+        );
     }
 }
