@@ -2,16 +2,14 @@
 
 use std::sync::Arc;
 
-use base64::Engine;
 use glam::{Mat4, Quat, Vec3};
 use gltf::Gltf;
 use gltf::animation::util::ReadOutputs;
 use models::rig::Trs;
 use models::rig::export::{ExportError, ExportOptions, MAX_POSES, export_glb};
-use models::rig::glb::read_glb;
+use models::rig::glb::{glb_to_gltf_json, read_glb};
 use models::rig::kinematics::{fk, solve_pose};
 use models::rig::procedural::{self, Creature, FPS, KEYFRAMES};
-use serde_json::Value;
 
 fn opts(name: &str) -> ExportOptions {
     ExportOptions {
@@ -20,8 +18,11 @@ fn opts(name: &str) -> ExportOptions {
     }
 }
 
-/// Reads every channel of animation `anim` as (node, path, keyframe values as f32 rows).
-fn channels(gltf: &Gltf, anim: usize) -> Vec<(usize, String, Vec<f32>, Vec<Vec<f32>>)> {
+/// One animation channel read back: (target node, path, key times, key values as f32 rows).
+type Channel = (usize, String, Vec<f32>, Vec<Vec<f32>>);
+
+/// Reads every channel of animation `anim`.
+fn channels(gltf: &Gltf, anim: usize) -> Vec<Channel> {
     let blob = gltf.blob.as_deref().unwrap();
     let a = gltf.animations().nth(anim).unwrap();
     a.channels()
@@ -181,7 +182,7 @@ fn solved_poses_export_onto_the_source_glb() {
     assert_eq!(&db[..declared], &sb[..declared]);
     let new_len = dst.json["buffers"][0]["byteLength"].as_u64().unwrap() as usize;
     assert!(new_len > declared && new_len <= db.len() && db.len() - new_len < 4);
-    assert!(db.len() % 4 == 0 && out.len() % 4 == 0);
+    assert!(db.len().is_multiple_of(4) && out.len().is_multiple_of(4));
 
     // Keyed values FK back to the solved positions.
     let world = fk(&rig, &poses[1]).unwrap();
@@ -198,37 +199,35 @@ fn solved_poses_export_onto_the_source_glb() {
     assert_eq!(export_glb(&rig, &[], &opts("none")).unwrap(), source);
 }
 
-/// The procedural GLB as a .gltf JSON with its buffer as a data URI.
-fn as_gltf_json(glb: &[u8]) -> Vec<u8> {
-    let parts = read_glb(glb).unwrap();
-    let mut json = parts.json;
-    let data = base64::engine::general_purpose::STANDARD.encode(parts.bin.unwrap());
-    json["buffers"][0]["uri"] =
-        Value::String(format!("data:application/octet-stream;base64,{data}"));
-    serde_json::to_vec(&json).unwrap()
-}
-
 #[test]
-fn gltf_json_sources_get_a_new_bin_buffer() {
+fn gltf_json_sources_get_their_data_uris_merged_into_the_bin_chunk() {
     let built = procedural::build(Creature::Snake, 0);
-    let source = as_gltf_json(&built.glb().unwrap());
+    let source = glb_to_gltf_json(&built.glb().unwrap()).unwrap();
+    assert_eq!(source[0], b'{');
     let mut rig = built.rig.clone();
     rig.source_glb = Some(Arc::from(source));
     let out = export_glb(&rig, &built.keyframes[..4], &opts("again")).unwrap();
     let parts = read_glb(&out).unwrap();
     let buffers = parts.json["buffers"].as_array().unwrap();
-    assert_eq!(buffers.len(), 2);
+    assert_eq!(buffers.len(), 1);
     assert!(buffers[0].get("uri").is_none(), "buffer 0 is the BIN chunk");
-    assert!(buffers[1]["uri"].as_str().unwrap().starts_with("data:"));
-    let views = parts.json["bufferViews"].as_array().unwrap();
-    let anim_views = views.iter().filter(|v| v["buffer"] == 0).count();
-    assert_eq!(anim_views, 2, "input and output views of the new clip");
-    assert!(
-        views.iter().filter(|v| v["buffer"] == 1).count() > 5,
-        "old views shifted"
-    );
     let gltf = Gltf::from_slice(&out).unwrap();
     assert_eq!(gltf.animations().count(), 2);
+    // The relocated mesh data still reads back.
+    let blob = gltf.blob.as_deref().unwrap();
+    let prim = gltf.meshes().next().unwrap().primitives().next().unwrap();
+    let positions: Vec<[f32; 3]> = prim
+        .reader(|_| Some(blob))
+        .read_positions()
+        .unwrap()
+        .collect();
+    let mesh = rig.mesh.as_ref().unwrap();
+    assert_eq!(positions.len(), mesh.positions.len());
+    assert_eq!(
+        positions[mesh.positions.len() - 1],
+        mesh.positions.last().unwrap().to_array()
+    );
+    assert_eq!(channels(&gltf, 1)[5].3.len(), 4);
 }
 
 #[test]
@@ -320,7 +319,7 @@ fn bad_poses_and_options_are_refused() {
     );
     // Unnormalised rotations are normalised, not refused.
     let mut scaled = good.to_vec();
-    scaled[0][3].rotation = scaled[0][3].rotation * 2.0;
+    scaled[0][3].rotation *= 2.0;
     let out = export_glb(rig, &scaled, &opts("x")).unwrap();
     Gltf::from_slice(&out).unwrap();
 
@@ -360,17 +359,17 @@ fn non_contiguous_node_indices_are_remapped_and_skeleton_only_rigs_export() {
 #[test]
 fn multi_root_skeletons_get_a_common_root() {
     let built = procedural::build(Creature::Bird, 0);
-    let mut rig = built.rig.clone();
-    let tail = rig.joints.iter().position(|j| j.name == "tail1").unwrap();
-    let joint = &mut rig.joints[tail];
-    joint.parent = None;
-    joint.pre = Mat4::IDENTITY;
-    joint.rest_local = Trs::from_matrix(&joint.rest_world);
-    rig.rebuild_node_set();
-    let roots = rig.node_parents.iter().filter(|p| p.is_none()).count();
+    let two = procedural::with_detached_root(&built, "tail1").unwrap();
+    let roots = two.rig.node_parents.iter().filter(|p| p.is_none()).count();
     assert_eq!(roots, 2);
-    let rest = models::rig::kinematics::rest_locals(&rig);
-    let out = export_glb(&rig, &[rest.clone(), rest], &opts("two_roots")).unwrap();
+    // Cutting the joint loose changes no world position, at rest or in the clip.
+    for (a, b) in two.keyframes.iter().zip(&built.rig.clips[0].frames) {
+        let world = fk(&two.rig, a).unwrap();
+        for (m, p) in world.iter().zip(b) {
+            assert!((m.w_axis.truncate() - *p).length() < 1e-5);
+        }
+    }
+    let out = two.glb().unwrap();
     let gltf = Gltf::from_slice(&out).unwrap();
     let scene = gltf.default_scene().unwrap();
     let top: Vec<_> = scene
@@ -380,4 +379,6 @@ fn multi_root_skeletons_get_a_common_root() {
     assert!(top.contains(&"Skeleton".to_string()), "{top:?}");
     let skeleton = gltf.nodes().find(|n| n.name() == Some("Skeleton")).unwrap();
     assert_eq!(skeleton.children().count(), 2);
+    assert!(procedural::with_detached_root(&built, "hips").is_none());
+    assert!(procedural::with_detached_root(&built, "nope").is_none());
 }

@@ -3,7 +3,10 @@
 //! `vips-procedural write DIR [--seed N] [--no-poses]` writes `<creature>.glb` for every
 //! creature (mesh, skin and its animation clip) and, unless `--no-poses`, `<creature>_poses.glb`:
 //! the same character with one more clip whose keyframes are poses solved from perturbed node
-//! positions (exercising positions → rotations and export onto an existing GLB).
+//! positions (exercising positions → rotations and export onto an existing GLB). With poses it
+//! also writes two variants that cover the other export paths: `snake_from_gltf_poses.glb`
+//! (poses appended to a .gltf JSON source, which gets a new BIN buffer) and
+//! `bird_two_roots.glb` (a two-root skeleton, written with a common root node).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -12,6 +15,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use glam::Vec3;
 use models::rig::export::{ExportOptions, export_glb};
+use models::rig::glb::glb_to_gltf_json;
 use models::rig::kinematics::solve_pose;
 use models::rig::normalize::Normalizer;
 use models::rig::procedural::{self, Creature, ProceduralRig};
@@ -85,11 +89,32 @@ fn write_all(dir: &Path, seed: u64, poses: bool) -> Result<()> {
             );
         }
     }
+    if poses {
+        write_variants(dir, seed)?;
+    }
     Ok(())
 }
 
-/// Solves poses from noisy node positions of clip frames and appends them as a clip to `glb`.
-fn perturbed_poses_glb(built: &ProceduralRig, glb: Vec<u8>, seed: u64) -> Result<Vec<u8>> {
+fn write_variants(dir: &Path, seed: u64) -> Result<()> {
+    let snake = procedural::build(Creature::Snake, seed);
+    let json = glb_to_gltf_json(&snake.glb()?)?;
+    let posed = perturbed_poses_glb(&snake, json, seed)?;
+    let path = dir.join("snake_from_gltf_poses.glb");
+    std::fs::write(&path, &posed).with_context(|| format!("writing {}", path.display()))?;
+    println!("{}: {} bytes", path.display(), posed.len());
+
+    let bird = procedural::build(Creature::Bird, seed);
+    let two = procedural::with_detached_root(&bird, "tail1").context("bird has a tail1 joint")?;
+    let glb = two.glb()?;
+    let path = dir.join("bird_two_roots.glb");
+    std::fs::write(&path, &glb).with_context(|| format!("writing {}", path.display()))?;
+    println!("{}: {} bytes", path.display(), glb.len());
+    Ok(())
+}
+
+/// Solves poses from noisy node positions of clip frames and appends them as a clip to
+/// `source` (GLB or .gltf JSON bytes of the same character).
+fn perturbed_poses_glb(built: &ProceduralRig, source: Vec<u8>, seed: u64) -> Result<Vec<u8>> {
     let mut rig = built.rig.clone();
     let scale = 1.0 / Normalizer::from_rig(&rig).scale;
     let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x5eed));
@@ -117,7 +142,7 @@ fn perturbed_poses_glb(built: &ProceduralRig, glb: Vec<u8>, seed: u64) -> Result
             .collect();
         locals.push(solve_pose(&rig, &nodes)?.locals);
     }
-    rig.source_glb = Some(Arc::from(glb));
+    rig.source_glb = Some(Arc::from(source));
     let opts = ExportOptions {
         fps: 1.0,
         clip_name: "solved_poses".into(),

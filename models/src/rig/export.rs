@@ -247,9 +247,9 @@ fn source_err(msg: impl Into<String>) -> ExportError {
     ExportError::Source(msg.into())
 }
 
-/// Splits the source into (document, BIN data, index of the buffer the BIN chunk backs). A
-/// source without a BIN chunk (a .gltf, or a GLB with only URI buffers) gets a new buffer 0 and
-/// every existing buffer reference moves up by one.
+/// Splits the source into its document and the data of buffer 0, the buffer the output's BIN
+/// chunk backs. A source without a BIN chunk (a .gltf, or a GLB with only URI buffers) gets a
+/// new buffer 0: every `data:` URI buffer is decoded into it, and the other buffers move up.
 fn open_source(src: &[u8]) -> Result<(Map<String, Value>, Vec<u8>), ExportError> {
     let (json, bin) = if glb::is_glb(src) {
         let parts = glb::read_glb(src)?;
@@ -274,48 +274,108 @@ fn open_source(src: &[u8]) -> Result<(Map<String, Value>, Vec<u8>), ExportError>
                     "buffers[0] has a uri although the GLB has a BIN chunk",
                 ));
             }
-            let declared = first
-                .get("byteLength")
-                .and_then(Value::as_u64)
-                .ok_or_else(|| source_err("buffers[0].byteLength missing"))?;
-            let declared = usize::try_from(declared)
-                .ok()
-                .filter(|&d| d <= bin.len())
-                .ok_or_else(|| source_err("buffers[0].byteLength exceeds the BIN chunk"))?;
+            let declared = declared_length(first, 0)?;
+            if declared > bin.len() {
+                return Err(source_err("buffers[0].byteLength exceeds the BIN chunk"));
+            }
             bin.truncate(declared);
             bin
         }
-        None => {
-            shift_buffer_references(&mut doc);
-            array_mut(&mut doc, "buffers").insert(0, json!({"byteLength": 0}));
-            Vec::new()
-        }
+        None => merge_data_uri_buffers(&mut doc)?,
     };
     Ok((doc, bin))
 }
 
-/// Moves every buffer index in `bufferViews` (including extension blocks such as
-/// EXT_meshopt_compression) up by one, to make room for a new buffer 0.
-fn shift_buffer_references(doc: &mut Map<String, Value>) {
-    let Some(Value::Array(views)) = doc.get_mut("bufferViews") else {
-        return;
-    };
-    for view in views.iter_mut().filter_map(Value::as_object_mut) {
-        bump(view.get_mut("buffer"));
-        if let Some(Value::Object(exts)) = view.get_mut("extensions") {
-            for ext in exts.values_mut().filter_map(Value::as_object_mut) {
-                bump(ext.get_mut("buffer"));
+fn declared_length(buffer: &Map<String, Value>, index: usize) -> Result<usize, ExportError> {
+    buffer
+        .get("byteLength")
+        .and_then(Value::as_u64)
+        .and_then(|d| usize::try_from(d).ok())
+        .ok_or_else(|| source_err(format!("buffers[{index}].byteLength missing")))
+}
+
+/// The bytes of a base64 `data:` URI, or `None` for any other URI.
+fn decode_data_uri(uri: &str) -> Option<Result<Vec<u8>, String>> {
+    use base64::Engine;
+    let rest = uri.strip_prefix("data:")?;
+    let (header, data) = rest.split_once(',')?;
+    if !header.ends_with(";base64") {
+        return Some(Err("data URI is not base64".into()));
+    }
+    Some(
+        base64::engine::general_purpose::STANDARD
+            .decode(data)
+            .map_err(|e| e.to_string()),
+    )
+}
+
+/// Builds a new buffer 0 from every `data:` URI buffer (each 4-byte aligned) and renumbers
+/// the buffer views (and buffer indices in their extensions, such as EXT_meshopt_compression)
+/// to match. Buffers with other URIs are kept after it. Returns the new buffer 0's data.
+fn merge_data_uri_buffers(doc: &mut Map<String, Value>) -> Result<Vec<u8>, ExportError> {
+    let old = std::mem::take(array_mut(doc, "buffers"));
+    let mut bin = Vec::new();
+    let mut kept = vec![json!({"byteLength": 0})];
+    // Old buffer index → (new index, byte offset inside it).
+    let mut moved = Vec::with_capacity(old.len());
+    for (i, buffer) in old.into_iter().enumerate() {
+        let uri = buffer.get("uri").and_then(Value::as_str);
+        match uri.and_then(decode_data_uri) {
+            Some(decoded) => {
+                let mut data = decoded.map_err(|e| source_err(format!("buffers[{i}]: {e}")))?;
+                let declared = buffer
+                    .as_object()
+                    .map_or(Ok(data.len()), |b| declared_length(b, i))?;
+                if declared > data.len() {
+                    return Err(source_err(format!(
+                        "buffers[{i}].byteLength {declared} exceeds its {} bytes",
+                        data.len()
+                    )));
+                }
+                data.truncate(declared);
+                while !bin.len().is_multiple_of(4) {
+                    bin.push(0);
+                }
+                moved.push((0u64, bin.len() as u64));
+                bin.extend_from_slice(&data);
+            }
+            None => {
+                moved.push((kept.len() as u64, 0));
+                kept.push(buffer);
             }
         }
     }
-}
-
-fn bump(v: Option<&mut Value>) {
-    if let Some(v) = v
-        && let Some(i) = v.as_u64()
-    {
-        *v = json!(i + 1);
+    *array_mut(doc, "buffers") = kept;
+    let relocate = |block: &mut Map<String, Value>, what: &str| -> Result<(), ExportError> {
+        let Some(old) = block.get("buffer").and_then(Value::as_u64) else {
+            return Ok(());
+        };
+        let &(index, offset) = usize::try_from(old)
+            .ok()
+            .and_then(|o| moved.get(o))
+            .ok_or_else(|| source_err(format!("{what}: buffer {old} out of range")))?;
+        block.insert("buffer".into(), json!(index));
+        if offset > 0 {
+            let at = block.get("byteOffset").and_then(Value::as_u64).unwrap_or(0);
+            block.insert("byteOffset".into(), json!(at + offset));
+        }
+        Ok(())
+    };
+    if let Some(Value::Array(views)) = doc.get_mut("bufferViews") {
+        for (k, view) in views.iter_mut().enumerate() {
+            let Some(view) = view.as_object_mut() else {
+                continue;
+            };
+            let what = format!("bufferViews[{k}]");
+            relocate(view, &what)?;
+            if let Some(Value::Object(exts)) = view.get_mut("extensions") {
+                for ext in exts.values_mut().filter_map(Value::as_object_mut) {
+                    relocate(ext, &what)?;
+                }
+            }
+        }
     }
+    Ok(bin)
 }
 
 /// An animated node may not carry a `matrix`: replace it by the equivalent TRS.

@@ -113,7 +113,7 @@ pub fn read_glb(bytes: &[u8]) -> Result<GlbParts, GlbError> {
 }
 
 fn pad_to_4(buf: &mut Vec<u8>, fill: u8) {
-    while buf.len() % 4 != 0 {
+    while !buf.len().is_multiple_of(4) {
         buf.push(fill);
     }
 }
@@ -148,6 +148,24 @@ pub fn write_glb(json: &Value, bin: &[u8]) -> Result<Vec<u8>, GlbError> {
         out.extend_from_slice(&bin_bytes);
     }
     Ok(out)
+}
+
+/// Turns a GLB into an equivalent .gltf JSON document whose BIN chunk becomes buffer 0 as a
+/// base64 `data:` URI (used to test .gltf sources).
+pub fn glb_to_gltf_json(bytes: &[u8]) -> Result<Vec<u8>, GlbError> {
+    use base64::Engine;
+    let parts = read_glb(bytes)?;
+    let mut json = parts.json;
+    if let (Some(bin), Some(buffer)) = (parts.bin, json.pointer_mut("/buffers/0")) {
+        let data = base64::engine::general_purpose::STANDARD.encode(bin);
+        if let Value::Object(b) = buffer {
+            b.insert(
+                "uri".into(),
+                Value::String(format!("data:application/octet-stream;base64,{data}")),
+            );
+        }
+    }
+    serde_json::to_vec(&json).map_err(|e| GlbError::Json(e.to_string()))
 }
 
 /// The array `doc[key]`, created empty when missing (or replaced when it is not an array).

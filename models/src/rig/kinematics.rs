@@ -324,6 +324,15 @@ fn kabsch(pairs: &[(Vec3, Vec3, f32)]) -> Quat {
     Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32).normalize()
 }
 
+/// Right-multiplies `m` by the plane rotation (c, s) in columns (p, q).
+fn rotate_columns(m: &mut [[f64; 4]; 4], p: usize, q: usize, c: f64, s: f64) {
+    for row in m.iter_mut() {
+        let (x, y) = (row[p], row[q]);
+        row[p] = c * x - s * y;
+        row[q] = s * x + c * y;
+    }
+}
+
 /// The eigenvector of the largest eigenvalue of a symmetric 4×4 matrix (cyclic Jacobi).
 fn top_eigenvector(mut a: [[f64; 4]; 4]) -> [f64; 4] {
     let mut v = [[0.0f64; 4]; 4];
@@ -348,21 +357,14 @@ fn top_eigenvector(mut a: [[f64; 4]; 4]) -> [f64; 4] {
                 let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
                 let c = 1.0 / (t * t + 1.0).sqrt();
                 let s = t * c;
-                for k in 0..4 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
+                // a ← Jᵀ a J and v ← v J for the plane rotation J in (p, q).
+                rotate_columns(&mut a, p, q, c, s);
+                let (rp, rq) = (a[p], a[q]);
+                for (k, (x, y)) in rp.iter().zip(&rq).enumerate() {
+                    a[p][k] = c * x - s * y;
+                    a[q][k] = s * x + c * y;
                 }
-                for k in 0..4 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for row in v.iter_mut() {
-                    let (vkp, vkq) = (row[p], row[q]);
-                    row[p] = c * vkp - s * vkq;
-                    row[q] = s * vkp + c * vkq;
-                }
+                rotate_columns(&mut v, p, q, c, s);
             }
         }
     }

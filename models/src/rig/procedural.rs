@@ -145,6 +145,29 @@ pub fn glb(kind: Creature, seed: u64) -> Result<Vec<u8>, ExportError> {
     build(kind, seed).glb()
 }
 
+/// The same creature with joint `name` cut loose from its parent into a second skeleton root
+/// (its world pose unchanged at rest and in every keyframe), for multi-root tests. `None` when
+/// no joint has that name or it is already a root.
+pub fn with_detached_root(built: &ProceduralRig, name: &str) -> Option<ProceduralRig> {
+    let j = built.rig.joints.iter().position(|x| x.name == name)?;
+    built.rig.joints[j].parent?;
+    let mut out = built.clone();
+    let keyed_world: Vec<Mat4> = built
+        .keyframes
+        .iter()
+        .map(|locals| fk_unchecked(&built.rig, locals)[j])
+        .collect();
+    let joint = &mut out.rig.joints[j];
+    joint.parent = None;
+    joint.pre = Mat4::IDENTITY;
+    joint.rest_local = Trs::from_matrix(&joint.rest_world);
+    for (locals, world) in out.keyframes.iter_mut().zip(&keyed_world) {
+        locals[j] = Trs::from_matrix(world);
+    }
+    out.rig.rebuild_node_set();
+    Some(out)
+}
+
 fn salt(kind: Creature) -> u64 {
     match kind {
         Creature::Quadruped => 0x9e37_79b9_7f4a_7c15,
