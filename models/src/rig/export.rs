@@ -378,6 +378,55 @@ fn merge_data_uri_buffers(doc: &mut Map<String, Value>) -> Result<Vec<u8>, Expor
     Ok(bin)
 }
 
+/// Removes `skin.skeleton` where it is not a common root of the skin's joints. The property is
+/// optional and the importer ignores it, but a wrong one is a validator error (many exporters
+/// write it), and DCC tools may pick the wrong armature root from it.
+fn drop_invalid_skeletons(doc: &mut Map<String, Value>) {
+    let nodes = doc.get("nodes").and_then(Value::as_array);
+    let count = nodes.map_or(0, Vec::len);
+    let mut parent = vec![None; count];
+    for (i, node) in nodes.into_iter().flatten().enumerate() {
+        let children = node.get("children").and_then(Value::as_array);
+        for c in children.into_iter().flatten().filter_map(Value::as_u64) {
+            if let Some(slot) = usize::try_from(c).ok().and_then(|c| parent.get_mut(c)) {
+                *slot = Some(i);
+            }
+        }
+    }
+    // Whether `root` is `node` or one of its ancestors (bounded walk: cycles end it).
+    let under = |node: usize, root: usize| {
+        let mut at = Some(node);
+        for _ in 0..=count {
+            match at {
+                Some(n) if n == root => return true,
+                Some(n) => at = parent.get(n).copied().flatten(),
+                None => return false,
+            }
+        }
+        false
+    };
+    let Some(Value::Array(skins)) = doc.get_mut("skins") else {
+        return;
+    };
+    for skin in skins.iter_mut().filter_map(Value::as_object_mut) {
+        let Some(root) = skin.get("skeleton").and_then(Value::as_u64) else {
+            continue;
+        };
+        let joints = skin.get("joints").and_then(Value::as_array);
+        let valid = usize::try_from(root).is_ok_and(|root| {
+            root < count
+                && joints
+                    .into_iter()
+                    .flatten()
+                    .filter_map(Value::as_u64)
+                    .all(|j| usize::try_from(j).is_ok_and(|j| under(j, root)))
+        });
+        if !valid {
+            skin.remove("skeleton");
+        }
+    }
+}
+
 /// An animated node may not carry a `matrix`: replace it by the equivalent TRS.
 fn node_matrix_to_trs(node: &mut Map<String, Value>, index: usize) -> Result<(), ExportError> {
     let Some(m) = node.remove("matrix") else {
@@ -445,6 +494,7 @@ fn append_to_source(
             .ok_or_else(|| source_err(format!("joint node {t} not in nodes ({count})")))?;
         node_matrix_to_trs(node, t)?;
     }
+    drop_invalid_skeletons(&mut doc);
     {
         let mut w = BinWriter::new(&mut doc, &mut bin, 0);
         append_animation(&mut w, &targets, keys, opts);

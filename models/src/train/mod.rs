@@ -3,5 +3,3 @@
 pub mod ema;
 pub mod optim;
 // pub mod trainer; (joins with the data builder)
-
-
