@@ -195,3 +195,30 @@ fn exported_poses_re_import_as_the_solved_positions() {
         );
     }
 }
+
+#[test]
+fn committed_example_rigs_match_the_generator() {
+    // examples/rigs/*.glb are `vips-procedural write examples/rigs --no-poses` (seed 0); if the
+    // generator changes, regenerate them.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/rigs");
+    for kind in Creature::ALL {
+        let path = dir.join(format!("{}.glb", kind.name()));
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            bytes.len() < 300_000,
+            "{}: {} bytes",
+            path.display(),
+            bytes.len()
+        );
+        let built = procedural::build(kind, 0);
+        let rig = import(&bytes, FPS);
+        assert_same_rig(&format!("example {}", kind.name()), &rig, &built.rig);
+        let d = diag(&built.rig);
+        assert_same_frames(
+            kind.name(),
+            &rig.clips[0].frames,
+            &built.rig.clips[0].frames,
+            d,
+        );
+    }
+}
