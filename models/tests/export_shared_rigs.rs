@@ -47,6 +47,7 @@ fn poses_export_onto_every_animated_shared_rig() {
     };
     let (mut exported, mut draco) = (0, 0);
     let mut worst = 0f32;
+    let mut fit: Vec<(f32, String)> = Vec::new();
     for path in &files {
         let bytes = std::fs::read(path).unwrap();
         let name = path.file_stem().unwrap().to_string_lossy().to_string();
@@ -67,6 +68,17 @@ fn poses_export_onto_every_animated_shared_rig() {
         for frame in clip.frames.iter().step_by(step).take(3) {
             let nodes: Vec<Vec3> = rig.nodes.iter().map(|&j| frame[j]).collect();
             let solved = solve_pose(&rig, &nodes).unwrap();
+            // How far the bone-length-exact pose is from the clip (clips that stretch bones
+            // cannot be matched exactly).
+            let d = 1.0 / Normalizer::from_rig(&rig).scale;
+            let err = rig
+                .nodes
+                .iter()
+                .zip(&nodes)
+                .map(|(&j, p)| (solved.positions[j] - *p).length() / d)
+                .sum::<f32>()
+                / nodes.len().max(1) as f32;
+            fit.push((err, name.clone()));
             locals.push(solved.locals);
             positions.push(solved.positions);
         }
@@ -114,6 +126,14 @@ fn poses_export_onto_every_animated_shared_rig() {
         "exported onto {exported} of {} shared rigs ({draco} Draco files refused by the importer); \
          worst re-import error {worst:e} of the bbox diagonal",
         files.len()
+    );
+    fit.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mean = fit.iter().map(|f| f.0).sum::<f32>() / fit.len().max(1) as f32;
+    eprintln!(
+        "solve_pose vs clip frames, mean node error: {mean:e} of the diagonal over {} frames; \
+         worst {:?}",
+        fit.len(),
+        &fit[..fit.len().min(3)]
     );
     assert!(exported > 0);
 }
