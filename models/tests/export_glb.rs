@@ -280,16 +280,10 @@ fn bad_poses_and_options_are_refused() {
         ),
         ExportError::BadFps(0.0)
     );
-    assert!(matches!(
-        err(
-            good,
-            &ExportOptions {
-                fps: f32::NAN,
-                ..opts("x")
-            }
-        ),
-        ExportError::BadFps(_)
-    ));
+    for fps in [f32::NAN, -1.0, f32::INFINITY, 1001.0] {
+        let o = ExportOptions { fps, ..opts("x") };
+        assert!(matches!(err(good, &o), ExportError::BadFps(_)), "{fps}");
+    }
     let mut short = good.to_vec();
     short[1].pop();
     assert_eq!(

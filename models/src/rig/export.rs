@@ -26,6 +26,9 @@ use super::types::{Mesh, Rig, Trs};
 /// Most poses one export takes (10k keyframes of a 256-joint rig is about 100 MB).
 pub const MAX_POSES: usize = 10_000;
 
+/// Highest keyframe rate accepted (keeps key times distinct and meaningful in f32).
+pub const MAX_FPS: f32 = 1000.0;
+
 /// Influences per vertex written to `JOINTS_0`/`WEIGHTS_0`: the strongest ones, renormalised.
 pub const MAX_INFLUENCES: usize = 4;
 
@@ -35,7 +38,7 @@ const IDENTITY_TOLERANCE: f32 = 1e-6;
 /// Options of an export.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExportOptions {
-    /// Keyframe rate: pose `k` is keyed at `k / fps` seconds. Must be finite and positive.
+    /// Keyframe rate: pose `k` is keyed at `k / fps` seconds. Must be in (0, [`MAX_FPS`]].
     pub fps: f32,
     /// Name of the animation clip.
     pub clip_name: String,
@@ -53,8 +56,8 @@ impl Default for ExportOptions {
 /// Why an export was refused.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ExportError {
-    /// `fps` is not finite and positive.
-    #[error("fps must be finite and positive, got {0}")]
+    /// `fps` is not finite, positive and at most [`MAX_FPS`].
+    #[error("fps must be in (0, {MAX_FPS}], got {0}")]
     BadFps(f32),
     /// Too many poses for one export.
     #[error("{got} poses, at most {MAX_POSES} per export")]
@@ -115,7 +118,7 @@ fn check_poses(
     poses: &[Vec<Trs>],
     opts: &ExportOptions,
 ) -> Result<Vec<Vec<Trs>>, ExportError> {
-    if !(opts.fps.is_finite() && opts.fps > 0.0) {
+    if !(opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= MAX_FPS) {
         return Err(ExportError::BadFps(opts.fps));
     }
     if poses.len() > MAX_POSES {
@@ -158,7 +161,7 @@ fn check_poses(
     Ok(out)
 }
 
-/// The glTF node of each joint in the file being written, checked for duplicates.
+/// Refuses two joints that name the same glTF node (their channels would collide).
 fn check_distinct(nodes: &[usize]) -> Result<(), ExportError> {
     let mut seen = BTreeMap::new();
     for (j, &node) in nodes.iter().enumerate() {
@@ -171,8 +174,8 @@ fn check_distinct(nodes: &[usize]) -> Result<(), ExportError> {
     Ok(())
 }
 
-/// Appends the clip (when there are keys) to `doc`, with its data in buffer `buffer` = `bin`.
-/// `targets[j]` is the glTF node of joint `j`.
+/// Appends the clip (when there are keys) through `w`: one shared time accessor and T/R/S
+/// outputs per joint, LINEAR. `targets[j]` is the glTF node of joint `j`.
 fn append_animation(
     w: &mut BinWriter<'_>,
     targets: &[usize],
