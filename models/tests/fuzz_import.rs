@@ -44,23 +44,14 @@ fn seeds() -> Vec<Vec<u8>> {
     multi.skins.push(json!({"joints": [HIPS, HEAD]}));
     multi.meshes.push(json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jn, "WEIGHTS_0": wt}, "mode": 5}]}));
     let rigid = multi.push_f32(&[0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1, 0.0], "VEC3");
-    multi
-        .meshes
-        .push(json!({"primitives": [{"attributes": {"POSITION": rigid}}]}));
+    multi.meshes.push(json!({"primitives": [{"attributes": {"POSITION": rigid}}]}));
     multi.nodes[ARMATURE]["children"] = json!([HIPS, BODY, 6]);
     multi.nodes[CTRL]["children"] = json!([7]);
-    multi
-        .nodes
-        .push(json!({"name": "Hat", "mesh": 1, "skin": 1}));
-    multi
-        .nodes
-        .push(json!({"name": "Gun", "mesh": 2, "matrix": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0.5,1]}));
+    multi.nodes.push(json!({"name": "Hat", "mesh": 1, "skin": 1}));
+    multi.nodes.push(json!({"name": "Gun", "mesh": 2, "matrix": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0.5,1]}));
     variants.push(multi);
 
-    variants
-        .iter()
-        .flat_map(|g| [g.to_glb(), g.to_json()])
-        .collect()
+    variants.iter().flat_map(|g| [g.to_glb(), g.to_json()]).collect()
 }
 
 /// Byte values that tend to hit edge cases in lengths, counts and floats.
@@ -68,20 +59,7 @@ const SPECIAL: [u8; 8] = [0x00, 0xFF, 0x7F, 0x80, 0x01, 0xFE, 0x7F, 0xC0];
 
 /// Numbers to write into JSON in place of existing ones.
 const NUMBERS: [&str; 14] = [
-    "0",
-    "1",
-    "-1",
-    "2",
-    "3",
-    "4",
-    "7",
-    "255",
-    "65535",
-    "4294967295",
-    "1e39",
-    "-0.0",
-    "0.5",
-    "99999999999",
+    "0", "1", "-1", "2", "3", "4", "7", "255", "65535", "4294967295", "1e39", "-0.0", "0.5", "99999999999",
 ];
 
 fn mutate_numbers(rng: &mut ChaCha8Rng, text: &[u8]) -> Vec<u8> {
@@ -92,12 +70,7 @@ fn mutate_numbers(rng: &mut ChaCha8Rng, text: &[u8]) -> Vec<u8> {
     while i < text.len() {
         if text[i].is_ascii_digit() && payload.is_none_or(|p| i < p) {
             let s = i;
-            while i < text.len()
-                && (text[i].is_ascii_digit()
-                    || text[i] == b'.'
-                    || text[i] == b'e'
-                    || text[i] == b'-')
-            {
+            while i < text.len() && (text[i].is_ascii_digit() || text[i] == b'.' || text[i] == b'e' || text[i] == b'-') {
                 i += 1;
             }
             spans.push((s, i));
@@ -127,8 +100,7 @@ fn mutate_numbers(rng: &mut ChaCha8Rng, text: &[u8]) -> Vec<u8> {
 
 /// For GLB seeds, number mutation goes through the JSON chunk and repacks the container.
 fn mutate_glb_json(rng: &mut ChaCha8Rng, glb_bytes: &[u8]) -> Vec<u8> {
-    let json_len =
-        u32::from_le_bytes([glb_bytes[12], glb_bytes[13], glb_bytes[14], glb_bytes[15]]) as usize;
+    let json_len = u32::from_le_bytes([glb_bytes[12], glb_bytes[13], glb_bytes[14], glb_bytes[15]]) as usize;
     let json = &glb_bytes[20..20 + json_len];
     let bin_start = 20 + json_len + 8;
     let bin = &glb_bytes[bin_start..];
@@ -161,9 +133,7 @@ fn case(i: usize, seeds: &[Vec<u8>]) -> (Vec<u8>, &'static str) {
         }
         15..=19 => {
             let mut b = b"{\"nodes\":[{\"children\":[".to_vec();
-            let tail: Vec<u8> = (0..rng.random_range(0..64))
-                .map(|_| b"0123456789,[]{}\":ae-."[rng.random_range(0..21)])
-                .collect();
+            let tail: Vec<u8> = (0..rng.random_range(0..64)).map(|_| b"0123456789,[]{}\":ae-."[rng.random_range(0..21)]).collect();
             b.extend(tail);
             (b, "json-like garbage")
         }
@@ -232,17 +202,8 @@ fn no_input_panics() {
             Err(_) => panics.push(format!("case {i} ({kind}, {} bytes)", bytes.len())),
         }
     }
-    eprintln!(
-        "fuzz: {CASES} cases, {ok} imported, {err} refused, {} panicked",
-        panics.len()
-    );
-    assert!(
-        panics.is_empty(),
-        "panics (replay with case(i, &seeds())): {panics:#?}"
-    );
+    eprintln!("fuzz: {CASES} cases, {ok} imported, {err} refused, {} panicked", panics.len());
+    assert!(panics.is_empty(), "panics (replay with case(i, &seeds())): {panics:#?}");
     // The mutations must reach the importer's later stages, not only the container checks.
-    assert!(
-        ok > CASES / 20,
-        "only {ok} mutated inputs imported; the mutations are too blunt"
-    );
+    assert!(ok > CASES / 20, "only {ok} mutated inputs imported; the mutations are too blunt");
 }

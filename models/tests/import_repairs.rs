@@ -47,19 +47,12 @@ fn nan_negative_and_infinite_weights_become_zero() {
     j[2] = [0, 0, 0, 2];
     set_weights(&mut g, &j, &w);
     let rig = import(&g);
-    assert!(
-        warning(&rig, "nan_weights").starts_with("3 vertices"),
-        "{}",
-        warning(&rig, "nan_weights")
-    );
+    assert!(warning(&rig, "nan_weights").starts_with("3 vertices"), "{}", warning(&rig, "nan_weights"));
     let inf = &rig.mesh.as_ref().unwrap().influences;
     let spine = rig.joints.iter().position(|j| j.node == SPINE).unwrap();
     let head = rig.joints.iter().position(|j| j.node == HEAD).unwrap();
     assert_eq!(inf.of(0).collect::<Vec<_>>(), vec![(spine, 1.0)]);
-    assert_eq!(
-        inf.of(1).collect::<Vec<_>>(),
-        vec![(spine, 0.5), (head, 0.5)]
-    );
+    assert_eq!(inf.of(1).collect::<Vec<_>>(), vec![(spine, 0.5), (head, 0.5)]);
     assert_eq!(inf.of(2).collect::<Vec<_>>(), vec![(head, 1.0)]);
 }
 
@@ -86,10 +79,7 @@ fn weights_are_renormalised() {
     let rig = import(&g);
     let inf = &rig.mesh.as_ref().unwrap().influences;
     let w: Vec<f32> = inf.of(3).map(|(_, w)| w).collect();
-    assert!(
-        (w[0] - 0.25).abs() < 1e-6 && (w[1] - 0.75).abs() < 1e-6,
-        "{w:?}"
-    );
+    assert!((w[0] - 0.25).abs() < 1e-6 && (w[1] - 0.75).abs() < 1e-6, "{w:?}");
 }
 
 #[test]
@@ -119,10 +109,7 @@ fn u16_joints_normalised_u8_weights_and_a_second_set() {
     let j1: Vec<u16> = (0..10).flat_map(|_| [2u16, 0, 0, 0]).collect();
     let w1: Vec<u16> = (0..10).flat_map(|_| [39321u16, 0, 0, 0]).collect(); // 0.6
     let (ja, wa) = (g.push_u16(&j0, "VEC4", false), g.push_u8(&w0, "VEC4", true));
-    let (jb, wb) = (
-        g.push_u16(&j1, "VEC4", false),
-        g.push_u16(&w1, "VEC4", true),
-    );
+    let (jb, wb) = (g.push_u16(&j1, "VEC4", false), g.push_u16(&w1, "VEC4", true));
     let attrs = &mut g.meshes[0]["primitives"][0]["attributes"];
     attrs["JOINTS_0"] = json!(ja);
     attrs["WEIGHTS_0"] = json!(wa);
@@ -132,10 +119,7 @@ fn u16_joints_normalised_u8_weights_and_a_second_set() {
     let inf = &rig.mesh.as_ref().unwrap().influences;
     let w: Vec<(usize, f32)> = inf.of(5).collect();
     assert_eq!(w.len(), 3);
-    assert!(
-        (w[0].1 - 0.2).abs() < 1e-5 && (w[2].1 - 0.6).abs() < 1e-5,
-        "{w:?}"
-    );
+    assert!((w[0].1 - 0.2).abs() < 1e-5 && (w[2].1 - 0.6).abs() < 1e-5, "{w:?}");
     assert!(rig.warnings.is_empty(), "{:?}", rig.warnings);
 }
 
@@ -147,14 +131,8 @@ fn morph_targets_are_ignored_with_a_warning() {
     let times = g.push_f32(&[0.0, 1.0], "SCALAR");
     let wts = g.push_f32(&[0.0, 1.0], "SCALAR");
     let anim = &mut g.animations[0];
-    anim["samplers"]
-        .as_array_mut()
-        .unwrap()
-        .push(json!({"input": times, "output": wts}));
-    anim["channels"]
-        .as_array_mut()
-        .unwrap()
-        .push(json!({"sampler": 1, "target": {"node": BODY, "path": "weights"}}));
+    anim["samplers"].as_array_mut().unwrap().push(json!({"input": times, "output": wts}));
+    anim["channels"].as_array_mut().unwrap().push(json!({"sampler": 1, "target": {"node": BODY, "path": "weights"}}));
     let rig = import(&g);
     assert!(warning(&rig, "morph_targets_ignored").contains("mesh(es) [0]"));
     assert!(warning(&rig, "morph_channels_skipped").starts_with("1 animation"));
@@ -203,13 +181,7 @@ fn given_normals_are_transformed_and_missing_ones_computed() {
     let given = import(&g);
     let computed = import(&reference_rig());
     let want = armature().transform_vector3(glam::Vec3::Z).normalize();
-    for (a, b) in given
-        .mesh
-        .unwrap()
-        .normals
-        .iter()
-        .zip(&computed.mesh.unwrap().normals)
-    {
+    for (a, b) in given.mesh.unwrap().normals.iter().zip(&computed.mesh.unwrap().normals) {
         assert!(a.dot(want) > 0.9999, "{a:?}");
         assert!(a.dot(*b).abs() > 0.9999);
     }
@@ -219,8 +191,7 @@ fn given_normals_are_transformed_and_missing_ones_computed() {
 fn static_meshes_are_left_out_with_a_warning() {
     let mut g = reference_rig();
     let pos = g.push_f32(&[0.0; 9], "VEC3");
-    g.meshes
-        .push(json!({"primitives": [{"attributes": {"POSITION": pos}}]}));
+    g.meshes.push(json!({"primitives": [{"attributes": {"POSITION": pos}}]}));
     g.nodes.push(json!({"name": "Ground", "mesh": 1}));
     let rig = import(&g);
     assert!(warning(&rig, "static_mesh_ignored").contains("node 6"));
@@ -230,18 +201,11 @@ fn static_meshes_are_left_out_with_a_warning() {
 #[test]
 fn long_clips_are_cut_and_the_total_is_bounded() {
     let g = reference_rig();
-    let opts = ImportOptions {
-        fps: 100.0,
-        max_frames_per_clip: 20,
-        ..ImportOptions::default()
-    };
+    let opts = ImportOptions { fps: 100.0, max_frames_per_clip: 20, ..ImportOptions::default() };
     let rig = import_rig(&g.to_json(), "t", &opts).unwrap();
     assert_eq!(rig.clips[0].frames.len(), 20);
     assert!(warning(&rig, "clip_truncated").contains("101 → 20"));
-    let opts = ImportOptions {
-        max_total_frames: 5,
-        ..ImportOptions::default()
-    };
+    let opts = ImportOptions { max_total_frames: 5, ..ImportOptions::default() };
     let rig = import_rig(&g.to_json(), "t", &opts).unwrap();
     assert!(rig.clips.is_empty());
     assert!(warning(&rig, "clips_dropped").contains("Bend"));
@@ -260,10 +224,7 @@ fn empty_names_become_node_indices() {
 #[test]
 fn missing_inverse_bind_matrices_mean_identity() {
     let mut g = reference_rig();
-    g.skins[0]
-        .as_object_mut()
-        .unwrap()
-        .remove("inverseBindMatrices");
+    g.skins[0].as_object_mut().unwrap().remove("inverseBindMatrices");
     let rig = import(&g);
     // Every joint's rest world is then the mesh node's world matrix (the armature).
     for j in &rig.joints {
@@ -277,14 +238,8 @@ fn draco_files_can_import_as_skeleton_only() {
     let mut g = reference_rig();
     g.meshes[0]["primitives"][0]["extensions"] =
         json!({"KHR_draco_mesh_compression": {"bufferView": 0, "attributes": {"POSITION": 0}}});
-    g.extra.insert(
-        "extensionsRequired".into(),
-        json!(["KHR_draco_mesh_compression"]),
-    );
-    let opts = ImportOptions {
-        skeleton_only_if_mesh_undecodable: true,
-        ..ImportOptions::default()
-    };
+    g.extra.insert("extensionsRequired".into(), json!(["KHR_draco_mesh_compression"]));
+    let opts = ImportOptions { skeleton_only_if_mesh_undecodable: true, ..ImportOptions::default() };
     let rig = import_rig(&g.to_json(), "t", &opts).unwrap();
     assert!(rig.mesh.is_none());
     assert_eq!(rig.nodes.len(), 4);

@@ -37,18 +37,13 @@ fn reference_rig_skeleton_rest_pose_and_nodes() {
     // Rest positions are armature · bind position (the scene frame), not the raw inverse IBMs.
     for (k, node) in [HIPS, SPINE, HEAD, CTRL].into_iter().enumerate() {
         let want = armature().transform_point3(Vec3::from_array(BIND[k]));
-        assert!(
-            close(joint(&rig, node).rest_position(), want),
-            "node {node}"
-        );
+        assert!(close(joint(&rig, node).rest_position(), want), "node {node}");
     }
     // The root's pre is the armature chain; rest_local composes back to rest_world.
     let hips = joint(&rig, HIPS);
     assert!(hips.pre.abs_diff_eq(armature(), 1e-5));
     for j in &rig.joints {
-        let parent = j
-            .parent
-            .map_or(Mat4::IDENTITY, |p| rig.joints[p].rest_world);
+        let parent = j.parent.map_or(Mat4::IDENTITY, |p| rig.joints[p].rest_world);
         let m = parent * j.pre * j.rest_local.matrix();
         assert!(m.abs_diff_eq(j.rest_world, 1e-4), "{}", j.name);
     }
@@ -73,8 +68,7 @@ fn mesh_is_in_the_scene_frame_with_unit_weights_and_normals() {
         assert!((sum - 1.0).abs() < 1e-6);
     }
     // The ladder lies in the armature's z = 0 plane; its normals are ±(armature · Z).
-    let n_axis = (Mat4::from_quat(Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2)))
-        .transform_vector3(Vec3::Z);
+    let n_axis = (Mat4::from_quat(Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2))).transform_vector3(Vec3::Z);
     for n in &mesh.normals {
         assert!((n.length() - 1.0).abs() < 1e-5);
         assert!(n.dot(n_axis).abs() > 0.999, "{n:?}");
@@ -105,27 +99,13 @@ fn clip_is_sampled_by_fk_in_the_scene_frame() {
     for (f, frame) in clip.frames.iter().enumerate() {
         let angle = std::f32::consts::FRAC_PI_2 * f as f32 / 10.0;
         let head_arm = Vec3::Y + Quat::from_rotation_z(angle) * Vec3::Y;
-        assert!(
-            close(frame[head], armature().transform_point3(head_arm)),
-            "frame {f}"
-        );
+        assert!(close(frame[head], armature().transform_point3(head_arm)), "frame {f}");
     }
-    let opts = ImportOptions {
-        fps: 30.0,
-        ..ImportOptions::default()
-    };
+    let opts = ImportOptions { fps: 30.0, ..ImportOptions::default() };
     let rig30 = import_rig(&reference_rig().to_json(), "t", &opts).unwrap();
     assert_eq!(rig30.clips[0].frames.len(), 31);
-    let no_clips = ImportOptions {
-        load_clips: false,
-        ..ImportOptions::default()
-    };
-    assert!(
-        import_rig(&reference_rig().to_json(), "t", &no_clips)
-            .unwrap()
-            .clips
-            .is_empty()
-    );
+    let no_clips = ImportOptions { load_clips: false, ..ImportOptions::default() };
+    assert!(import_rig(&reference_rig().to_json(), "t", &no_clips).unwrap().clips.is_empty());
 }
 
 #[test]
@@ -136,9 +116,7 @@ fn step_and_cubic_spline_interpolation() {
     let steps = g.push_f32(&[0.0, 0.0, 0.0, 1.0, 0.0, 0.0], "VEC3");
     // CUBICSPLINE on Head translation: from (0,1,0) to (0,2,0) with zero tangents (smoothstep).
     let cubic = g.push_f32(
-        &[
-            0., 0., 0., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 2., 0., 0., 0., 0.,
-        ],
+        &[0., 0., 0., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 2., 0., 0., 0., 0.],
         "VEC3",
     );
     g.animations = vec![json!({
@@ -163,10 +141,7 @@ fn step_and_cubic_spline_interpolation() {
         let u = f as f32 / 10.0;
         let s = 3.0 * u * u - 2.0 * u * u * u;
         let want = Vec3::new(if f == 10 { 1.0 } else { 0.0 }, 2.0 + s, 0.0);
-        assert!(
-            close(clip.frames[f][head], a.transform_point3(want)),
-            "frame {f}"
-        );
+        assert!(close(clip.frames[f][head], a.transform_point3(want)), "frame {f}");
     }
 }
 
@@ -175,17 +150,11 @@ fn animated_non_joint_ancestor_moves_the_skeleton() {
     let mut g = reference_rig();
     let times = g.push_f32(&[0.0, 1.0], "SCALAR");
     let tr = g.push_f32(&[0.5, 0.0, 0.0, 0.5, 3.0, 0.0], "VEC3");
-    g.animations = vec![
-        json!({"samplers": [{"input": times, "output": tr}], "channels": [{"sampler": 0, "target": {"node": ARMATURE, "path": "translation"}}]}),
-    ];
+    g.animations = vec![json!({"samplers": [{"input": times, "output": tr}], "channels": [{"sampler": 0, "target": {"node": ARMATURE, "path": "translation"}}]})];
     let rig = import(&g);
     let last = rig.clips[0].frames.last().unwrap();
     for (j, p) in rig.joints.iter().zip(last) {
-        assert!(
-            close(*p, j.rest_position() + Vec3::new(0.0, 3.0, 0.0)),
-            "{}",
-            j.name
-        );
+        assert!(close(*p, j.rest_position() + Vec3::new(0.0, 3.0, 0.0)), "{}", j.name);
     }
 }
 
@@ -195,15 +164,11 @@ fn non_joint_node_between_joints_becomes_pre() {
     // Spine → Helper (translation 0, 0.5, 0) → Head (translation 0, 0.5, 0).
     g.nodes[SPINE]["children"] = json!([6]);
     g.nodes[HEAD]["translation"] = json!([0.0, 0.5, 0.0]);
-    g.nodes
-        .push(json!({"name": "Helper", "children": [HEAD], "translation": [0.0, 0.5, 0.0]}));
+    g.nodes.push(json!({"name": "Helper", "children": [HEAD], "translation": [0.0, 0.5, 0.0]}));
     let rig = import(&g);
     let head = joint(&rig, HEAD);
     assert_eq!(rig.joints[head.parent.unwrap()].node, SPINE);
-    assert!(
-        head.pre
-            .abs_diff_eq(Mat4::from_translation(Vec3::new(0.0, 0.5, 0.0)), 1e-6)
-    );
+    assert!(head.pre.abs_diff_eq(Mat4::from_translation(Vec3::new(0.0, 0.5, 0.0)), 1e-6));
     assert!(close(head.rest_local.translation, Vec3::new(0.0, 0.5, 0.0)));
     assert!(rig.warnings.is_empty(), "{:?}", rig.warnings);
 }
@@ -236,14 +201,10 @@ fn skin_order_that_is_not_topological_is_sorted() {
     assert_eq!(rig.joints[0].node, HIPS);
     let reference = import(&reference_rig());
     for j in &reference.joints {
-        assert!(close(
-            joint(&rig, j.node).rest_position(),
-            j.rest_position()
-        ));
+        assert!(close(joint(&rig, j.node).rest_position(), j.rest_position()));
     }
     // Vertex 9 (top) is weighted to Head in both.
-    let head_of =
-        |r: &Rig| r.joints[r.mesh.as_ref().unwrap().influences.of(9).next().unwrap().0].node;
+    let head_of = |r: &Rig| r.joints[r.mesh.as_ref().unwrap().influences.of(9).next().unwrap().0].node;
     assert_eq!(head_of(&rig), HEAD);
     assert_eq!(head_of(&reference), HEAD);
 }
@@ -254,17 +215,9 @@ fn rest_differing_from_defaults_is_reported_with_its_size() {
     let q = Quat::from_rotation_z(30f32.to_radians());
     g.nodes[SPINE]["rotation"] = json!(q.to_array());
     let rig = import(&g);
-    let w = rig
-        .warnings
-        .iter()
-        .find(|w| w.code == "rest_ne_bind")
-        .expect("rest_ne_bind");
+    let w = rig.warnings.iter().find(|w| w.code == "rest_ne_bind").expect("rest_ne_bind");
     assert!(w.message.contains("30.0°"), "{}", w.message);
-    assert!(
-        w.message.contains("Spine") || w.message.contains("Head"),
-        "{}",
-        w.message
-    );
+    assert!(w.message.contains("Spine") || w.message.contains("Head"), "{}", w.message);
     // The rest pose follows the bind pose, not the node defaults.
     let want = armature().transform_point3(Vec3::new(0.0, 2.0, 0.0));
     assert!(close(joint(&rig, HEAD).rest_position(), want));
@@ -279,10 +232,7 @@ fn skeleton_only_file_makes_every_joint_a_node() {
     assert!(rig.mesh.is_none());
     assert_eq!(rig.nodes.len(), 4);
     // Without a mesh node the bind frame is the armature (the root joint's parent).
-    assert!(close(
-        joint(&rig, HEAD).rest_position(),
-        armature().transform_point3(Vec3::new(0.0, 2.0, 0.0))
-    ));
+    assert!(close(joint(&rig, HEAD).rest_position(), armature().transform_point3(Vec3::new(0.0, 2.0, 0.0))));
     assert!(rig.warnings.is_empty(), "{:?}", rig.warnings);
 }
 
@@ -290,11 +240,9 @@ fn skeleton_only_file_makes_every_joint_a_node() {
 fn rigid_mesh_under_a_joint_moves_with_it_and_makes_it_a_node() {
     let mut g = reference_rig();
     let pos = g.push_f32(&[0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1, 0.0], "VEC3");
-    g.meshes
-        .push(json!({"primitives": [{"attributes": {"POSITION": pos}}]}));
+    g.meshes.push(json!({"primitives": [{"attributes": {"POSITION": pos}}]}));
     g.nodes[CTRL]["children"] = json!([6]);
-    g.nodes
-        .push(json!({"name": "Gun", "mesh": 1, "translation": [0.0, 0.0, 0.5]}));
+    g.nodes.push(json!({"name": "Gun", "mesh": 1, "translation": [0.0, 0.0, 0.5]}));
     let rig = import(&g);
     let mesh = rig.mesh.as_ref().unwrap();
     assert_eq!(mesh.positions.len(), 13);
@@ -321,11 +269,8 @@ fn several_skins_over_one_joint_set_merge_and_the_largest_is_chosen() {
         .flat_map(|p| Mat4::from_translation(-Vec3::from_array(*p)).to_cols_array())
         .collect();
     let ibm = g.push_f32(&ibm, "MAT4");
-    g.skins
-        .push(json!({"joints": [HIPS, HEAD], "inverseBindMatrices": ibm}));
-    g.meshes.push(
-        json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jn, "WEIGHTS_0": wt}}]}),
-    );
+    g.skins.push(json!({"joints": [HIPS, HEAD], "inverseBindMatrices": ibm}));
+    g.meshes.push(json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jn, "WEIGHTS_0": wt}}]}));
     g.nodes[ARMATURE]["children"] = json!([HIPS, BODY, 6]);
     g.nodes.push(json!({"name": "Hat", "mesh": 1, "skin": 1}));
     let rig = import(&g);
@@ -333,24 +278,10 @@ fn several_skins_over_one_joint_set_merge_and_the_largest_is_chosen() {
     let mesh = rig.mesh.as_ref().unwrap();
     assert_eq!(mesh.positions.len(), 13);
     let head = rig.joints.iter().position(|j| j.node == HEAD).unwrap();
-    assert_eq!(
-        mesh.influences.of(12).collect::<Vec<_>>(),
-        vec![(head, 1.0)]
-    );
-    assert!(close(
-        mesh.positions[12],
-        armature().transform_point3(Vec3::new(0.0, 2.1, 0.0))
-    ));
+    assert_eq!(mesh.influences.of(12).collect::<Vec<_>>(), vec![(head, 1.0)]);
+    assert!(close(mesh.positions[12], armature().transform_point3(Vec3::new(0.0, 2.1, 0.0))));
     // Asking for skin 1 gives its two joints; skin 0's mesh is not over its joint set.
-    let one = import_rig(
-        &g.to_json(),
-        "t",
-        &ImportOptions {
-            skin: Some(1),
-            ..ImportOptions::default()
-        },
-    )
-    .unwrap();
+    let one = import_rig(&g.to_json(), "t", &ImportOptions { skin: Some(1), ..ImportOptions::default() }).unwrap();
     assert_eq!(one.joints.len(), 2);
     assert_eq!(one.joints[1].parent, Some(0));
     assert_eq!(one.mesh.as_ref().unwrap().positions.len(), 3);
@@ -364,26 +295,16 @@ fn several_roots_are_kept() {
     g.nodes[HIPS]["children"] = json!([SPINE]);
     g.nodes[ARMATURE]["children"] = json!([HIPS, BODY, CTRL]);
     let rig = import(&g);
-    let roots: Vec<usize> = rig
-        .joints
-        .iter()
-        .filter(|j| j.parent.is_none())
-        .map(|j| j.node)
-        .collect();
+    let roots: Vec<usize> = rig.joints.iter().filter(|j| j.parent.is_none()).map(|j| j.node).collect();
     assert_eq!(roots, vec![HIPS, CTRL]);
-    assert!(close(
-        joint(&rig, CTRL).rest_position(),
-        armature().transform_point3(Vec3::X)
-    ));
+    assert!(close(joint(&rig, CTRL).rest_position(), armature().transform_point3(Vec3::X)));
 }
 
 #[test]
 fn unweighted_joint_between_weighted_ones_is_skipped_in_node_parents() {
     let mut g = reference_rig();
     // Reweight: nothing on Spine, so Head's node parent is Hips.
-    let jn: Vec<u8> = (0..10)
-        .flat_map(|v| [if v < 6 { 0 } else { 2 }, 0, 0, 0])
-        .collect();
+    let jn: Vec<u8> = (0..10).flat_map(|v| [if v < 6 { 0 } else { 2 }, 0, 0, 0]).collect();
     let jacc = g.push_u8(&jn, "VEC4", false);
     g.meshes[0]["primitives"][0]["attributes"]["JOINTS_0"] = json!(jacc);
     let rig = import(&g);

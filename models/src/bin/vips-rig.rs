@@ -136,11 +136,7 @@ fn summarize(rig: &Rig) -> Summary {
             "  ".repeat(depth[i]),
             j.node,
             j.name,
-            if j.is_node {
-                ""
-            } else {
-                "  (unweighted: not a model node)"
-            }
+            if j.is_node { "" } else { "  (unweighted: not a model node)" }
         ));
         stack.extend(children[i].iter().rev());
     }
@@ -151,19 +147,10 @@ fn summarize(rig: &Rig) -> Summary {
         model_nodes: rig.nodes.len(),
         roots: rig.joints.iter().filter(|j| j.parent.is_none()).count(),
         rigid_or_weighted: rig.joints.iter().filter(|j| j.is_node).map(label).collect(),
-        dropped_control_bones: rig
-            .joints
-            .iter()
-            .filter(|j| !j.is_node)
-            .map(label)
-            .collect(),
+        dropped_control_bones: rig.joints.iter().filter(|j| !j.is_node).map(label).collect(),
         vertices: rig.mesh.as_ref().map_or(0, |m| m.positions.len()),
         triangles: rig.mesh.as_ref().map_or(0, |m| m.triangles.len()),
-        clips: rig
-            .clips
-            .iter()
-            .map(|c| (c.name.clone(), c.frames.len()))
-            .collect(),
+        clips: rig.clips.iter().map(|c| (c.name.clone(), c.frames.len())).collect(),
         total_frames: rig.clips.iter().map(|c| c.frames.len()).sum(),
         rest_bbox_min: lo.to_array(),
         rest_bbox_max: hi.to_array(),
@@ -192,17 +179,10 @@ fn print_summary(s: &Summary) {
         println!("  {l}");
     }
     if !s.dropped_control_bones.is_empty() {
-        println!(
-            "dropped control bones: {}",
-            s.dropped_control_bones.join(", ")
-        );
+        println!("dropped control bones: {}", s.dropped_control_bones.join(", "));
     }
     println!("mesh: {} vertices, {} triangles", s.vertices, s.triangles);
-    println!(
-        "clips: {} ({} frames in all)",
-        s.clips.len(),
-        s.total_frames
-    );
+    println!("clips: {} ({} frames in all)", s.clips.len(), s.total_frames);
     for (name, frames) in &s.clips {
         println!("  {name}: {frames} frames");
     }
@@ -230,9 +210,9 @@ fn collect(paths: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
             entries.sort();
             let (dirs, files): (Vec<_>, Vec<_>) = entries.into_iter().partition(|e| e.is_dir());
             out.extend(files.into_iter().filter(|f| {
-                f.extension().and_then(|e| e.to_str()).is_some_and(|e| {
-                    e.eq_ignore_ascii_case("glb") || e.eq_ignore_ascii_case("gltf")
-                })
+                f.extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| e.eq_ignore_ascii_case("glb") || e.eq_ignore_ascii_case("gltf"))
             }));
             out.extend(collect(&dirs)?);
         } else {
@@ -282,10 +262,7 @@ fn manifest_checks(rig: &Rig) -> [(&'static str, String); 4] {
         ("weighted_joints", weighted),
         (
             "vertex_count",
-            rig.mesh
-                .as_ref()
-                .map_or(0, |m| m.positions.len())
-                .to_string(),
+            rig.mesh.as_ref().map_or(0, |m| m.positions.len()).to_string(),
         ),
         ("clips", rig.clips.len().to_string()),
     ]
@@ -345,11 +322,7 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
                     s.clips.len(),
                     s.total_frames,
                     s.rest_height,
-                    if codes.is_empty() {
-                        String::new()
-                    } else {
-                        format!(" [{}]", codes.join(","))
-                    }
+                    if codes.is_empty() { String::new() } else { format!(" [{}]", codes.join(",")) }
                 );
                 if let Some(m) = &manifest {
                     check_row(f, m, &rig, &mut mismatches);

@@ -3,3 +3,5 @@
 pub mod ema;
 pub mod optim;
 // pub mod trainer; (joins with the data builder)
+
+

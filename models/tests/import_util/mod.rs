@@ -22,19 +22,11 @@ pub struct Gltf {
 
 impl Gltf {
     /// Appends raw bytes as a new buffer view plus accessor; returns the accessor index.
-    pub fn push_raw(
-        &mut self,
-        bytes: &[u8],
-        component_type: u32,
-        count: usize,
-        kind: &str,
-        normalized: bool,
-    ) -> usize {
+    pub fn push_raw(&mut self, bytes: &[u8], component_type: u32, count: usize, kind: &str, normalized: bool) -> usize {
         while self.bin.len() % 4 != 0 {
             self.bin.push(0);
         }
-        self.views
-            .push(json!({"buffer": 0, "byteOffset": self.bin.len(), "byteLength": bytes.len()}));
+        self.views.push(json!({"buffer": 0, "byteOffset": self.bin.len(), "byteLength": bytes.len()}));
         self.bin.extend_from_slice(bytes);
         let mut a = json!({"bufferView": self.views.len() - 1, "componentType": component_type, "count": count, "type": kind});
         if normalized {
@@ -90,8 +82,7 @@ impl Gltf {
     /// The document as .gltf JSON with the buffer as a base64 data: URI.
     pub fn to_json(&self) -> Vec<u8> {
         let b64 = base64::engine::general_purpose::STANDARD.encode(&self.bin);
-        serde_json::to_vec(&self.root(Some(format!("data:application/octet-stream;base64,{b64}"))))
-            .unwrap()
+        serde_json::to_vec(&self.root(Some(format!("data:application/octet-stream;base64,{b64}")))).unwrap()
     }
 
     /// The document as GLB with a BIN chunk.
@@ -137,11 +128,7 @@ fn components(kind: &str) -> usize {
 /// The armature node's transform in the reference rig: −90° about X and ×2, like the Quaternius
 /// exporters' armature objects.
 pub fn armature() -> Mat4 {
-    Mat4::from_scale_rotation_translation(
-        Vec3::splat(2.0),
-        Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
-        Vec3::new(0.5, 0.0, 0.0),
-    )
+    Mat4::from_scale_rotation_translation(Vec3::splat(2.0), Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2), Vec3::new(0.5, 0.0, 0.0))
 }
 
 /// Node indices of the reference rig.
@@ -153,12 +140,7 @@ pub const BODY: usize = 4;
 pub const CTRL: usize = 5;
 
 /// Bind positions (armature space) of Hips, Spine, Head, Ctrl.
-pub const BIND: [[f32; 3]; 4] = [
-    [0.0, 0.0, 0.0],
-    [0.0, 1.0, 0.0],
-    [0.0, 2.0, 0.0],
-    [1.0, 0.0, 0.0],
-];
+pub const BIND: [[f32; 3]; 4] = [[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 2.0, 0.0], [1.0, 0.0, 0.0]];
 
 /// A reference rig: Armature(−90°X, ×2) → Hips → Spine → Head, plus an unweighted control bone
 /// Ctrl under Hips, and a skinned mesh node Body under the armature. The mesh is a ladder of 10
@@ -201,18 +183,13 @@ pub fn reference_rig() -> Gltf {
         json!({"name": "Body", "mesh": 0, "skin": 0}),
         json!({"name": "Ctrl", "translation": [1.0, 0.0, 0.0]}),
     ];
-    g.extra
-        .insert("scenes".into(), json!([{"nodes": [ARMATURE]}]));
-    g.meshes = vec![
-        json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx}]}),
-    ];
+    g.extra.insert("scenes".into(), json!([{"nodes": [ARMATURE]}]));
+    g.meshes = vec![json!({"primitives": [{"attributes": {"POSITION": pos, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx}]})];
     g.skins = vec![json!({"joints": [HIPS, SPINE, HEAD, CTRL], "inverseBindMatrices": ibm})];
     let times = g.push_f32(&[0.0, 1.0], "SCALAR");
     let q1 = Quat::from_rotation_z(std::f32::consts::FRAC_PI_2);
     let rots = g.push_f32(&[0.0, 0.0, 0.0, 1.0, q1.x, q1.y, q1.z, q1.w], "VEC4");
-    g.animations = vec![
-        json!({"name": "Bend", "samplers": [{"input": times, "output": rots}], "channels": [{"sampler": 0, "target": {"node": SPINE, "path": "rotation"}}]}),
-    ];
+    g.animations = vec![json!({"name": "Bend", "samplers": [{"input": times, "output": rots}], "channels": [{"sampler": 0, "target": {"node": SPINE, "path": "rotation"}}]})];
     g
 }
 

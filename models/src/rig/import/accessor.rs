@@ -250,9 +250,7 @@ pub(crate) fn read(doc: &Document, index: usize, what: &str) -> Result<Values, I
         }
     }
     if let Some(sp) = &a.sparse {
-        apply_sparse(
-            doc, index, a, sp, &offsets, elem, csize, normalized, &mut data,
-        )?;
+        apply_sparse(doc, index, a, sp, &offsets, elem, csize, normalized, &mut data)?;
     }
     Ok(Values {
         data,
@@ -441,10 +439,7 @@ mod tests {
         );
         let doc = parse(&json).unwrap();
         let e = read(&doc, 0, "test").err().unwrap();
-        assert!(
-            matches!(e, ImportError::Accessor { accessor: 0, ref reason } if reason.contains("overrun")),
-            "{e}"
-        );
+        assert!(matches!(e, ImportError::Accessor { accessor: 0, ref reason } if reason.contains("overrun")), "{e}");
 
         let json = doc_with(
             r#"{"bufferView":0,"componentType":5126,"count":1,"type":"VEC3"}"#,
@@ -452,10 +447,7 @@ mod tests {
             &[0u8; 24],
         );
         let e = read(&parse(&json).unwrap(), 0, "test").err().unwrap();
-        assert!(
-            matches!(e, ImportError::BufferView { view: 0, ref reason } if reason.contains("byteStride")),
-            "{e}"
-        );
+        assert!(matches!(e, ImportError::BufferView { view: 0, ref reason } if reason.contains("byteStride")), "{e}");
 
         let json = doc_with(
             r#"{"bufferView":0,"componentType":5126,"count":1,"type":"SCALAR"}"#,
@@ -505,9 +497,6 @@ mod tests {
         let (offsets, elem) = element_layout(9, 3, 1);
         assert_eq!(elem, 12);
         assert_eq!(offsets, vec![0, 1, 2, 4, 5, 6, 8, 9, 10]);
-        assert_eq!(
-            element_layout(16, 4, 4),
-            ((0..16).map(|k| k * 4).collect(), 64)
-        );
+        assert_eq!(element_layout(16, 4, 4), ((0..16).map(|k| k * 4).collect(), 64));
     }
 }

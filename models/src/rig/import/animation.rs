@@ -53,11 +53,7 @@ impl Channel {
     /// The keyframe value (not tangent) of key `k`.
     fn key(&self, k: usize) -> &[f32] {
         let n = self.ncomp();
-        let at = if self.interp == Interp::Cubic {
-            (3 * k + 1) * n
-        } else {
-            k * n
-        };
+        let at = if self.interp == Interp::Cubic { (3 * k + 1) * n } else { k * n };
         &self.values[at..at + n]
     }
 
@@ -149,15 +145,12 @@ fn decode_channel(
             len: node_count,
         });
     }
-    let sampler = anim
-        .samplers
-        .get(ch.sampler)
-        .ok_or_else(|| ImportError::BadReference {
-            what: format!("animation {ai} channel {ci}"),
-            kind: "sampler",
-            index: ch.sampler,
-            len: anim.samplers.len(),
-        })?;
+    let sampler = anim.samplers.get(ch.sampler).ok_or_else(|| ImportError::BadReference {
+        what: format!("animation {ai} channel {ci}"),
+        kind: "sampler",
+        index: ch.sampler,
+        len: anim.samplers.len(),
+    })?;
     let interp = match sampler.interpolation.as_deref() {
         None | Some("LINEAR") => Interp::Linear,
         Some("STEP") => Interp::Step,
@@ -180,12 +173,7 @@ fn decode_channel(
         return Err(anim_err(
             ai,
             ci,
-            format!(
-                "keyframe times decrease at key {} ({} after {})",
-                k + 1,
-                times[k + 1],
-                times[k]
-            ),
+            format!("keyframe times decrease at key {} ({} after {})", k + 1, times[k + 1], times[k]),
         ));
     }
     let ncomp = if path == Path::Rotation { 4 } else { 3 };
@@ -206,9 +194,7 @@ fn decode_channel(
         ));
     }
     if values.iter().any(|v| !v.is_finite()) {
-        return Err(ImportError::NonFinite(format!(
-            "animation {ai} channel {ci} output values"
-        )));
+        return Err(ImportError::NonFinite(format!("animation {ai} channel {ci} output values")));
     }
     if path == Path::Rotation && interp != Interp::Cubic {
         for (k, q) in values.chunks_exact_mut(4).enumerate() {
@@ -300,10 +286,7 @@ pub(crate) fn sample_clips(
         let want = (f64::from(duration) * f64::from(sampling.fps) + 1e-4).floor() as u64 + 1;
         let mut frames_n = usize::try_from(want).unwrap_or(usize::MAX);
         if frames_n > sampling.max_frames_per_clip {
-            truncated.push(format!(
-                "{name:?} ({frames_n} → {})",
-                sampling.max_frames_per_clip
-            ));
+            truncated.push(format!("{name:?} ({frames_n} → {})", sampling.max_frames_per_clip));
             frames_n = sampling.max_frames_per_clip;
         }
         if total_frames + frames_n > sampling.max_total_frames {
@@ -338,20 +321,13 @@ pub(crate) fn sample_clips(
                 }
             }
             for &x in &order {
-                let local = if slot[x] == usize::MAX {
-                    scene.local[x]
-                } else {
-                    trs[slot[x]].matrix()
-                };
+                let local = if slot[x] == usize::MAX { scene.local[x] } else { trs[slot[x]].matrix() };
                 world[x] = match scene.parent[x] {
                     Some(p) => world[p] * local,
                     None => local,
                 };
             }
-            let pos: Vec<Vec3> = joints
-                .iter()
-                .map(|j| world[j.node].w_axis.truncate())
-                .collect();
+            let pos: Vec<Vec3> = joints.iter().map(|j| world[j.node].w_axis.truncate()).collect();
             if let Some(j) = pos.iter().position(|p| !p.is_finite()) {
                 return Err(ImportError::NonFinite(format!(
                     "animation {ai} frame {f}: world position of node {}",
@@ -369,16 +345,11 @@ pub(crate) fn sample_clips(
     if morph_clips > 0 {
         warnings.push(
             "morph_channels_skipped",
-            format!(
-                "{morph_clips} animation(s) drive morph-target weights; those channels are skipped"
-            ),
+            format!("{morph_clips} animation(s) drive morph-target weights; those channels are skipped"),
         );
     }
     if !skipped.is_empty() {
-        warnings.push(
-            "channels_skipped",
-            format!("ignored: {}", skipped.join(", ")),
-        );
+        warnings.push("channels_skipped", format!("ignored: {}", skipped.join(", ")));
     }
     if !truncated.is_empty() {
         warnings.push(
@@ -414,12 +385,7 @@ mod tests {
 
     #[test]
     fn linear_step_and_clamping() {
-        let c = chan(
-            Path::Translation,
-            Interp::Linear,
-            vec![1.0, 3.0],
-            vec![0., 0., 0., 2., 4., 6.],
-        );
+        let c = chan(Path::Translation, Interp::Linear, vec![1.0, 3.0], vec![0., 0., 0., 2., 4., 6.]);
         let mut v = [0.0; 4];
         c.sample(2.0, &mut v);
         assert_eq!(&v[..3], &[1.0, 2.0, 3.0]);
@@ -427,12 +393,7 @@ mod tests {
         assert_eq!(&v[..3], &[0.0, 0.0, 0.0]);
         c.sample(9.0, &mut v);
         assert_eq!(&v[..3], &[2.0, 4.0, 6.0]);
-        let s = chan(
-            Path::Translation,
-            Interp::Step,
-            vec![1.0, 3.0],
-            vec![0., 0., 0., 2., 4., 6.],
-        );
+        let s = chan(Path::Translation, Interp::Step, vec![1.0, 3.0], vec![0., 0., 0., 2., 4., 6.]);
         s.sample(2.9, &mut v);
         assert_eq!(&v[..3], &[0.0, 0.0, 0.0]);
         s.sample(3.0, &mut v);
@@ -473,12 +434,7 @@ mod tests {
 
     #[test]
     fn equal_times_take_the_later_key() {
-        let c = chan(
-            Path::Scale,
-            Interp::Linear,
-            vec![0.0, 1.0, 1.0],
-            vec![1., 1., 1., 2., 2., 2., 3., 3., 3.],
-        );
+        let c = chan(Path::Scale, Interp::Linear, vec![0.0, 1.0, 1.0], vec![1., 1., 1., 2., 2., 2., 3., 3., 3.]);
         let mut v = [0.0; 4];
         c.sample(1.0, &mut v);
         assert_eq!(&v[..3], &[3.0, 3.0, 3.0]);

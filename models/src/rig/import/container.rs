@@ -93,9 +93,7 @@ fn split_glb(bytes: &[u8]) -> Result<(&[u8], Option<&[u8]>), ImportError> {
     }
     let version = read_u32(bytes, 4).unwrap_or(0);
     if version != 2 {
-        return Err(glb(format!(
-            "version {version}, only version 2 is supported"
-        )));
+        return Err(glb(format!("version {version}, only version 2 is supported")));
     }
     let declared = read_u32(bytes, 8).unwrap_or(0) as usize;
     if declared > bytes.len() {
@@ -214,9 +212,7 @@ fn decode_data_uri(buffer: usize, uri: &str) -> Result<Vec<u8>, ImportError> {
         buffer,
         reason: reason.to_string(),
     };
-    let (header, payload) = rest
-        .split_once(',')
-        .ok_or_else(|| bad("no ',' separator"))?;
+    let (header, payload) = rest.split_once(',').ok_or_else(|| bad("no ',' separator"))?;
     if !header.ends_with(";base64") {
         return Err(bad("only base64 data: URIs are supported"));
     }
@@ -268,10 +264,7 @@ mod tests {
     fn truncated_glb_is_refused() {
         let bytes = glb(br#"{"buffers":[{"byteLength":4}]}"#, Some(&[1, 2, 3, 4]));
         let err = parse(&bytes[..bytes.len() - 2]).err().unwrap();
-        assert!(
-            matches!(err, ImportError::Glb(ref m) if m.contains("truncated")),
-            "{err}"
-        );
+        assert!(matches!(err, ImportError::Glb(ref m) if m.contains("truncated")), "{err}");
     }
 
     #[test]
@@ -280,10 +273,7 @@ mod tests {
         let bin_len_at = bytes.len() - 12;
         bytes[bin_len_at..bin_len_at + 4].copy_from_slice(&100u32.to_le_bytes());
         let err = parse(&bytes).err().unwrap();
-        assert!(
-            matches!(err, ImportError::Glb(ref m) if m.contains("chunk 1")),
-            "{err}"
-        );
+        assert!(matches!(err, ImportError::Glb(ref m) if m.contains("chunk 1")), "{err}");
     }
 
     #[test]
@@ -297,36 +287,17 @@ mod tests {
 
     #[test]
     fn data_uri_is_decoded_and_external_uris_refused() {
-        let doc = parse(
-            br#"{"buffers":[{"byteLength":3,"uri":"data:application/octet-stream;base64,AQID"}]}"#,
-        )
-        .unwrap();
+        let doc =
+            parse(br#"{"buffers":[{"byteLength":3,"uri":"data:application/octet-stream;base64,AQID"}]}"#)
+                .unwrap();
         assert_eq!(&*doc.buffers[0], &[1, 2, 3]);
-        for uri in [
-            "model.bin",
-            "http://example.com/a.bin",
-            "file:///etc/passwd",
-            "../x.bin",
-        ] {
+        for uri in ["model.bin", "http://example.com/a.bin", "file:///etc/passwd", "../x.bin"] {
             let json = format!(r#"{{"buffers":[{{"byteLength":3,"uri":"{uri}"}}]}}"#);
             let err = parse(json.as_bytes()).err().unwrap();
-            assert!(
-                matches!(
-                    err,
-                    ImportError::ExternalUri {
-                        what: "buffer",
-                        index: 0,
-                        ..
-                    }
-                ),
-                "{err}"
-            );
+            assert!(matches!(err, ImportError::ExternalUri { what: "buffer", index: 0, .. }), "{err}");
         }
         let err = parse(br#"{"images":[{"uri":"tex.png"}]}"#).err().unwrap();
-        assert!(
-            matches!(err, ImportError::ExternalUri { what: "image", .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ImportError::ExternalUri { what: "image", .. }), "{err}");
     }
 
     #[test]
@@ -334,17 +305,11 @@ mod tests {
         let err = parse(br#"{"buffers":[{"byteLength":9,"uri":"data:;base64,AQID"}]}"#)
             .err()
             .unwrap();
-        assert!(
-            matches!(err, ImportError::Buffer { buffer: 0, .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ImportError::Buffer { buffer: 0, .. }), "{err}");
         let err = parse(br#"{"buffers":[{"byteLength":1,"uri":"data:;base64,@@@"}]}"#)
             .err()
             .unwrap();
-        assert!(
-            matches!(err, ImportError::BadDataUri { buffer: 0, .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ImportError::BadDataUri { buffer: 0, .. }), "{err}");
     }
 
     #[test]

@@ -117,9 +117,7 @@ pub enum ImportError {
     },
 
     /// More vertices than the limit.
-    #[error(
-        "the rig's meshes have at least {count} vertices (reached at {at}); the limit is {max}"
-    )]
+    #[error("the rig's meshes have at least {count} vertices (reached at {at}); the limit is {max}")]
     TooManyVertices {
         /// Vertices counted so far.
         count: usize,
@@ -130,9 +128,7 @@ pub enum ImportError {
     },
 
     /// More triangle corners (vertex indices) than the limit.
-    #[error(
-        "the rig's meshes have at least {count} vertex indices (reached at {at}); the limit is {max}"
-    )]
+    #[error("the rig's meshes have at least {count} vertex indices (reached at {at}); the limit is {max}")]
     TooManyIndices {
         /// Indices counted so far.
         count: usize,

@@ -215,17 +215,9 @@ fn read_primitive(
         Some(a) => {
             let v = accessor::read_f32(doc, a, &what("NORMAL"), 3)?;
             if v.len() != n * 3 {
-                return Err(prim_err(
-                    mesh,
-                    p,
-                    format!("NORMAL has {} vertices, POSITION {n}", v.len() / 3),
-                ));
+                return Err(prim_err(mesh, p, format!("NORMAL has {} vertices, POSITION {n}", v.len() / 3)));
             }
-            Some(
-                v.chunks_exact(3)
-                    .map(|c| Vec3::new(c[0], c[1], c[2]))
-                    .collect(),
-            )
+            Some(v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect())
         }
         None => None,
     };
@@ -237,9 +229,7 @@ fn read_primitive(
     let mut weights = Vec::new();
     if want_skin {
         for set in 0.. {
-            let (Some(ja), Some(wa)) =
-                (at(&format!("JOINTS_{set}")), at(&format!("WEIGHTS_{set}")))
-            else {
+            let (Some(ja), Some(wa)) = (at(&format!("JOINTS_{set}")), at(&format!("WEIGHTS_{set}"))) else {
                 break;
             };
             let j = accessor::read_u32(doc, ja, &what(&format!("JOINTS_{set}")), 4)?;
@@ -255,19 +245,14 @@ fn read_primitive(
             if wv.component_type != accessor::F32 && !wv.normalized {
                 return Err(ImportError::Accessor {
                     accessor: wa,
-                    reason: format!(
-                        "{}: integer weights must be normalized",
-                        what(&format!("WEIGHTS_{set}"))
-                    ),
+                    reason: format!("{}: integer weights must be normalized", what(&format!("WEIGHTS_{set}"))),
                 });
             }
             if j.len() != n * 4 || wv.data.len() != n * 4 {
                 return Err(prim_err(
                     mesh,
                     p,
-                    format!(
-                        "JOINTS_{set}/WEIGHTS_{set} do not have one entry per vertex ({n} vertices)"
-                    ),
+                    format!("JOINTS_{set}/WEIGHTS_{set} do not have one entry per vertex ({n} vertices)"),
                 ));
             }
             joints.push(j);
@@ -291,13 +276,7 @@ fn triangles(mode: u32, idx: &[u32]) -> Option<Vec<[u32; 3]>> {
         5 => Some(
             idx.windows(3)
                 .enumerate()
-                .map(|(i, w)| {
-                    if i % 2 == 0 {
-                        [w[0], w[1], w[2]]
-                    } else {
-                        [w[1], w[0], w[2]]
-                    }
-                })
+                .map(|(i, w)| if i % 2 == 0 { [w[0], w[1], w[2]] } else { [w[1], w[0], w[2]] })
                 .collect(),
         ),
         6 => Some(
@@ -321,9 +300,7 @@ pub(crate) fn face_normals(positions: &[Vec3], tris: &[[u32; 3]]) -> Vec<Vec3> {
             n[i as usize] += f;
         }
     }
-    n.into_iter()
-        .map(|v| v.try_normalize().unwrap_or(Vec3::Y))
-        .collect()
+    n.into_iter().map(|v| v.try_normalize().unwrap_or(Vec3::Y)).collect()
 }
 
 fn normal_matrix(m: &Mat4) -> Mat3 {
@@ -342,15 +319,7 @@ pub(crate) fn build(
     limits: &Limits,
     warnings: &mut Warnings,
 ) -> Result<Geometry, ImportError> {
-    let binds = bindings(
-        doc,
-        scene,
-        joints,
-        joint_of_node,
-        skin,
-        bind_frame,
-        warnings,
-    )?;
+    let binds = bindings(doc, scene, joints, joint_of_node, skin, bind_frame, warnings)?;
     let mut rigid = vec![false; joints.len()];
     let mut positions: Vec<Vec3> = Vec::new();
     let mut normals: Vec<Vec3> = Vec::new();
@@ -370,8 +339,7 @@ pub(crate) fn build(
                 skipped_modes.push(format!("mesh {mesh} primitive {p} (mode {mode})"));
                 continue;
             }
-            if prim.targets.as_ref().is_some_and(|t| !t.is_empty()) && !morph_meshes.contains(&mesh)
-            {
+            if prim.targets.as_ref().is_some_and(|t| !t.is_empty()) && !morph_meshes.contains(&mesh) {
                 morph_meshes.push(mesh);
             }
             let pos_acc = prim
@@ -379,8 +347,7 @@ pub(crate) fn build(
                 .get("POSITION")
                 .copied()
                 .ok_or_else(|| prim_err(mesh, p, "has no POSITION"))?;
-            let n_here =
-                accessor::count(doc, pos_acc, &format!("mesh {mesh} primitive {p} POSITION"))?;
+            let n_here = accessor::count(doc, pos_acc, &format!("mesh {mesh} primitive {p} POSITION"))?;
             if positions.len().saturating_add(n_here) > limits.max_vertices {
                 return Err(ImportError::TooManyVertices {
                     count: positions.len().saturating_add(n_here),
@@ -395,11 +362,7 @@ pub(crate) fn build(
             let data = read_primitive(doc, mesh, p, skinned)?;
             let n = data.positions.len();
             if n > n_here {
-                return Err(prim_err(
-                    mesh,
-                    p,
-                    format!("decoded {n} vertices but POSITION declares {n_here}"),
-                ));
+                return Err(prim_err(mesh, p, format!("decoded {n} vertices but POSITION declares {n_here}")));
             }
             if let Some(v) = data.positions.iter().position(|v| !v.is_finite()) {
                 return Err(ImportError::NonFinite(format!(
@@ -409,11 +372,7 @@ pub(crate) fn build(
             let idx: Vec<u32> = match &data.indices {
                 Some(i) => {
                     if let Some(&bad) = i.iter().find(|&&x| x as usize >= n) {
-                        return Err(prim_err(
-                            mesh,
-                            p,
-                            format!("vertex index {bad} out of range ({n} vertices)"),
-                        ));
+                        return Err(prim_err(mesh, p, format!("vertex index {bad} out of range ({n} vertices)")));
                     }
                     i.clone()
                 }
@@ -431,28 +390,14 @@ pub(crate) fn build(
             // Influences of this primitive's vertices (rig joint indices).
             let mut vinfl: Vec<Vec<(u16, f32)>> = Vec::with_capacity(n);
             match binding {
-                Binding::Skinned {
-                    skin: s,
-                    rig_of_slot,
-                    ..
-                } => {
+                Binding::Skinned { skin: s, rig_of_slot, .. } => {
                     if data.joints.is_empty() {
                         repairs.unweighted.push((mesh, p, n));
                         vinfl.resize(n, Vec::new());
                     } else {
-                        let loc = Loc {
-                            mesh,
-                            prim: p,
-                            skin: *s,
-                        };
+                        let loc = Loc { mesh, prim: p, skin: *s };
                         for v in 0..n {
-                            vinfl.push(vertex_influences(
-                                &data,
-                                v,
-                                rig_of_slot,
-                                &loc,
-                                &mut repairs,
-                            )?);
+                            vinfl.push(vertex_influences(&data, v, rig_of_slot, &loc, &mut repairs)?);
                         }
                     }
                 }
@@ -466,26 +411,13 @@ pub(crate) fn build(
             let placed: Vec<(Vec3, Mat3)> = match binding {
                 Binding::Rigid { to_scene, .. } => {
                     let nm = normal_matrix(to_scene);
-                    data.positions
-                        .iter()
-                        .map(|&v| (to_scene.transform_point3(v), nm))
-                        .collect()
+                    data.positions.iter().map(|&v| (to_scene.transform_point3(v), nm)).collect()
                 }
-                Binding::Skinned {
-                    uniform: Some(m), ..
-                } => {
+                Binding::Skinned { uniform: Some(m), .. } => {
                     let nm = normal_matrix(m);
-                    data.positions
-                        .iter()
-                        .map(|&v| (m.transform_point3(v), nm))
-                        .collect()
+                    data.positions.iter().map(|&v| (m.transform_point3(v), nm)).collect()
                 }
-                Binding::Skinned {
-                    uniform: None,
-                    skin_mats,
-                    rig_of_slot,
-                    ..
-                } => data
+                Binding::Skinned { uniform: None, skin_mats, rig_of_slot, .. } => data
                     .positions
                     .iter()
                     .zip(&vinfl)
@@ -524,10 +456,7 @@ pub(crate) fn build(
     if !skipped_modes.is_empty() {
         warnings.push(
             "primitive_mode_skipped",
-            format!(
-                "non-triangle primitives skipped: {}",
-                skipped_modes.join(", ")
-            ),
+            format!("non-triangle primitives skipped: {}", skipped_modes.join(", ")),
         );
     }
     if !ignored_skin_attrs.is_empty() {
@@ -661,12 +590,7 @@ fn vertex_influences(
 
 /// Binds each vertex without weight to the nearest joint that carries weight (or a rigid
 /// mesh); to the first root joint when no joint does.
-fn bind_unweighted(
-    infl: &mut [Vec<(u16, f32)>],
-    positions: &[Vec3],
-    joints: &[Joint],
-    rigid: &[bool],
-) {
+fn bind_unweighted(infl: &mut [Vec<(u16, f32)>], positions: &[Vec3], joints: &[Joint], rigid: &[bool]) {
     let mut weighted = rigid.to_vec();
     for v in infl.iter() {
         for &(j, _) in v {
@@ -702,36 +626,13 @@ impl Repairs {
                 .map(|(m, p, c)| format!("mesh {m} primitive {p}: {c}"))
                 .collect::<Vec<_>>()
                 .join("; ");
-            (
-                total,
-                if v.len() > 6 {
-                    format!("{at}; …")
-                } else {
-                    at
-                },
-            )
+            (total, if v.len() > 6 { format!("{at}; …") } else { at })
         }
         let items = [
-            (
-                "nan_weights",
-                &self.bad_weights,
-                "vertices had NaN, infinite or negative skin weights, set to 0",
-            ),
-            (
-                "duplicate_joint_indices",
-                &self.duplicates,
-                "vertices listed one joint more than once; the weights were summed",
-            ),
-            (
-                "joint_index_out_of_range",
-                &self.oob_zero,
-                "vertices named a joint beyond the skin with zero weight; ignored",
-            ),
-            (
-                "unweighted_vertices",
-                &self.unweighted,
-                "vertices had no skin weight; each is bound to its nearest weighted joint",
-            ),
+            ("nan_weights", &self.bad_weights, "vertices had NaN, infinite or negative skin weights, set to 0"),
+            ("duplicate_joint_indices", &self.duplicates, "vertices listed one joint more than once; the weights were summed"),
+            ("joint_index_out_of_range", &self.oob_zero, "vertices named a joint beyond the skin with zero weight; ignored"),
+            ("unweighted_vertices", &self.unweighted, "vertices had no skin weight; each is bound to its nearest weighted joint"),
         ];
         for (code, v, what) in items {
             if !v.is_empty() {
@@ -765,11 +666,7 @@ mod tests {
         }
     }
 
-    const LOC: Loc = Loc {
-        mesh: 0,
-        prim: 0,
-        skin: 0,
-    };
+    const LOC: Loc = Loc { mesh: 0, prim: 0, skin: 0 };
 
     #[test]
     fn nan_and_duplicates_are_repaired_and_renormalised() {
@@ -785,20 +682,8 @@ mod tests {
     fn out_of_range_joint_with_weight_is_refused() {
         let mut r = Repairs::default();
         let d = data(vec![5, 0, 0, 0], vec![0.5, 0.5, 0.0, 0.0]);
-        let e = vertex_influences(&d, 0, &[0, 1], &LOC, &mut r)
-            .err()
-            .unwrap();
-        assert!(
-            matches!(
-                e,
-                ImportError::JointIndex {
-                    joint: 5,
-                    joints: 2,
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        let e = vertex_influences(&d, 0, &[0, 1], &LOC, &mut r).err().unwrap();
+        assert!(matches!(e, ImportError::JointIndex { joint: 5, joints: 2, .. }), "{e}");
         let d = data(vec![5, 0, 0, 0], vec![0.0, 1.0, 0.0, 0.0]);
         let out = vertex_influences(&d, 0, &[0, 1], &LOC, &mut r).unwrap();
         assert_eq!(out, vec![(0, 1.0)]);
@@ -807,14 +692,8 @@ mod tests {
 
     #[test]
     fn strips_and_fans_become_triangles() {
-        assert_eq!(
-            triangles(5, &[0, 1, 2, 3]).unwrap(),
-            vec![[0, 1, 2], [2, 1, 3]]
-        );
-        assert_eq!(
-            triangles(6, &[0, 1, 2, 3]).unwrap(),
-            vec![[0, 1, 2], [0, 2, 3]]
-        );
+        assert_eq!(triangles(5, &[0, 1, 2, 3]).unwrap(), vec![[0, 1, 2], [2, 1, 3]]);
+        assert_eq!(triangles(6, &[0, 1, 2, 3]).unwrap(), vec![[0, 1, 2], [0, 2, 3]]);
         assert!(triangles(1, &[0, 1]).is_none());
         assert!(triangles(6, &[]).unwrap().is_empty());
     }

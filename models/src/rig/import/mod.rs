@@ -315,10 +315,11 @@ fn bind_frame(doc: &Document, scene: &Scene, skin: usize) -> Result<Mat4, Import
     for &j in joints {
         is_joint[j] = true;
     }
-    let root = joints
-        .iter()
-        .copied()
-        .find(|&j| scene.nearest_ancestor(j, |a| is_joint[a]).is_none());
+    let root = joints.iter().copied().find(|&j| {
+        scene
+            .nearest_ancestor(j, |a| is_joint[a])
+            .is_none()
+    });
     Ok(root
         .and_then(|r| scene.parent[r])
         .map_or(Mat4::IDENTITY, |p| scene.world[p]))

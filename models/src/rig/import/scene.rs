@@ -42,11 +42,7 @@ fn local_transform(i: usize, n: &Node) -> Result<(Mat4, Option<Trs>), ImportErro
     let t = n.translation.unwrap_or([0.0; 3]);
     let r = n.rotation.unwrap_or([0.0, 0.0, 0.0, 1.0]);
     let s = n.scale.unwrap_or([1.0; 3]);
-    for (v, field) in [
-        (&t[..], "translation"),
-        (&r[..], "rotation"),
-        (&s[..], "scale"),
-    ] {
+    for (v, field) in [(&t[..], "translation"), (&r[..], "rotation"), (&s[..], "scale")] {
         if !finite(v) {
             return Err(ImportError::NonFinite(format!("node {i} {field}")));
         }
@@ -194,15 +190,9 @@ mod tests {
     #[test]
     fn cycles_two_parents_and_limits_are_refused() {
         let cyc = vec![node(vec![1]), node(vec![0])];
-        assert!(matches!(
-            Scene::build(&cyc, 10),
-            Err(ImportError::Cycle { .. })
-        ));
+        assert!(matches!(Scene::build(&cyc, 10), Err(ImportError::Cycle { .. })));
         let own = vec![node(vec![0])];
-        assert_eq!(
-            Scene::build(&own, 10).err(),
-            Some(ImportError::Cycle { node: 0 })
-        );
+        assert_eq!(Scene::build(&own, 10).err(), Some(ImportError::Cycle { node: 0 }));
         let two = vec![node(vec![2]), node(vec![2]), node(vec![])];
         assert_eq!(
             Scene::build(&two, 10).err(),
@@ -218,10 +208,7 @@ mod tests {
             Some(ImportError::TooManyNodes { count: 5, max: 4 })
         );
         let oob = vec![node(vec![7])];
-        assert!(matches!(
-            Scene::build(&oob, 4),
-            Err(ImportError::BadReference { index: 7, .. })
-        ));
+        assert!(matches!(Scene::build(&oob, 4), Err(ImportError::BadReference { index: 7, .. })));
     }
 
     #[test]
@@ -232,16 +219,10 @@ mod tests {
         assert_eq!(e, ImportError::NonFinite("node 0 translation".into()));
         let mut n = node(vec![]);
         n.rotation = Some([0.0; 4]);
-        assert!(matches!(
-            Scene::build(&[n], 4),
-            Err(ImportError::Degenerate(_))
-        ));
+        assert!(matches!(Scene::build(&[n], 4), Err(ImportError::Degenerate(_))));
         let mut n = node(vec![]);
         n.matrix = Some([f32::INFINITY; 16]);
-        assert!(matches!(
-            Scene::build(&[n], 4),
-            Err(ImportError::NonFinite(_))
-        ));
+        assert!(matches!(Scene::build(&[n], 4), Err(ImportError::NonFinite(_))));
     }
 
     #[test]

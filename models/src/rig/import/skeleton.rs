@@ -258,8 +258,7 @@ pub(crate) fn rest_vs_defaults(joints: &[Joint], scene: &Scene) -> Option<Warnin
     if worst_angle.0 <= REST_ANGLE_TOL_DEG && worst_pos.0 <= REST_POS_TOL {
         return None;
     }
-    let who =
-        |j: Option<&Joint>| j.map_or(String::new(), |j| format!("{} (node {})", j.name, j.node));
+    let who = |j: Option<&Joint>| j.map_or(String::new(), |j| format!("{} (node {})", j.name, j.node));
     Some(Warning {
         code: "rest_ne_bind".into(),
         message: format!(
