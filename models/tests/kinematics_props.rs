@@ -198,7 +198,7 @@ fn raw_pose_keeps_nodes_and_carries_control_bones_rigidly() {
     for p in nodes.iter_mut() {
         *p += random_unit(&mut rng) * 0.01 * d;
     }
-    let raw = joint_positions_from_nodes(&rig, &nodes);
+    let raw = joint_positions_from_nodes(&rig, &nodes).unwrap();
     assert_eq!(raw.len(), rig.joints.len());
     for (i, &j) in rig.nodes.iter().enumerate() {
         assert_eq!(raw[j], nodes[i], "node {i} must be passed through");
@@ -251,29 +251,7 @@ fn bad_input_gets_clear_errors() {
             index: 3
         }
     );
-    // The raw pose never fails: bad values pass through, others follow by translation.
-    let raw = joint_positions_from_nodes(&rig, &nan);
-    assert_eq!(raw.len(), rig.joints.len());
-    assert!(raw[rig.nodes[3]].y.is_nan());
-    assert_eq!(raw[rig.nodes[2]], nan[2]);
-    let helper = rig.joints.iter().position(|j| !j.is_node).unwrap();
-    let anchor = rig.joints[helper].parent.unwrap();
-    let anchor_node = rig.nodes.iter().position(|&j| j == anchor).unwrap();
-    let mut moved = rig.node_rest_positions();
-    moved.pop();
-    for p in moved.iter_mut() {
-        *p += Vec3::new(0.5, 0.0, 0.0);
-    }
-    let raw = joint_positions_from_nodes(&rig, &moved);
-    let want = rig.joints[helper].rest_position()
-        + (moved[anchor_node] - rig.joints[anchor].rest_position());
-    assert!((raw[helper] - want).length() < 1e-5);
-    let last = *rig.nodes.last().unwrap();
-    assert_eq!(
-        raw[last],
-        rig.joints[last].rest_position(),
-        "missing node stays at rest"
-    );
+    assert!(joint_positions_from_nodes(&rig, &nan).is_err());
     assert!(bone_length_error(&rig, &short).is_err());
     let mut locals = rest_locals(&rig);
     locals[2].rotation = Quat::from_xyzw(f32::INFINITY, 0.0, 0.0, 1.0);

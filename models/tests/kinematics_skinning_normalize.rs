@@ -151,10 +151,7 @@ fn root_horizontal_motion_is_removed_and_vertical_kept() {
     let travelled = frames.last().unwrap()[root] - frames[0][root];
     assert!(travelled.z > 0.5, "the walk travels forward");
     let before = frames.clone();
-    assert_eq!(
-        remove_root_horizontal_motion(&mut frames, root, rest_root),
-        frames.len()
-    );
+    remove_root_horizontal_motion(&mut frames, root, rest_root).unwrap();
     for (f, (frame, orig)) in frames.iter().zip(&before).enumerate() {
         let r = frame[root];
         assert!(
@@ -167,12 +164,14 @@ fn root_horizontal_motion_is_removed_and_vertical_kept() {
         assert!(shift.y == 0.0);
         assert!(max_err(&frame.iter().map(|p| *p + shift).collect::<Vec<_>>(), orig) < 1e-5);
     }
-    let unchanged = frames.clone();
     assert_eq!(
-        remove_root_horizontal_motion(&mut frames, 999, rest_root),
-        0
+        remove_root_horizontal_motion(&mut frames, 999, rest_root).unwrap_err(),
+        NormalizeError::RootOutOfRange {
+            frame: 0,
+            root: 999,
+            joints: rig.joints.len()
+        }
     );
-    assert_eq!(frames, unchanged, "frames without the root are left alone");
 }
 
 #[test]
@@ -181,34 +180,33 @@ fn static_clip_filter_follows_the_paper() {
         .map(|i| Vec3::new(i as f32 * 0.1, 0.0, 0.0))
         .collect();
     let constant = vec![base.clone(); 20];
-    assert!(is_static_clip(&constant));
-    assert!(is_static_clip(&[]));
+    assert!(is_static_clip(&constant).unwrap());
+    assert!(is_static_clip(&[]).unwrap());
 
     let moved = |d: f32| -> Vec<Vec3> { base.iter().map(|p| *p + Vec3::Y * d).collect() };
     assert!((rms_displacement(&moved(0.01), &base).unwrap() - 0.01).abs() < 1e-6);
     // 9 of 10 frames below the threshold: static; 8 of 10: moving.
     let mut clip = vec![base.clone(); 9];
     clip.push(moved(0.1));
-    assert!(is_static_clip(&clip));
+    assert!(is_static_clip(&clip).unwrap());
     let mut clip = vec![base.clone(); 8];
     clip.extend([moved(0.1), moved(0.1)]);
-    assert!(!is_static_clip(&clip));
+    assert!(!is_static_clip(&clip).unwrap());
     // Jitter just under the threshold stays static; just over, it moves.
     let jitter = |d: f32| {
         (0..10)
             .map(|k| moved(if k == 0 { 0.0 } else { d }))
             .collect::<Vec<_>>()
     };
-    assert!(is_static_clip(&jitter(STATIC_RMS_THRESHOLD * 0.9)));
-    assert!(!is_static_clip(&jitter(STATIC_RMS_THRESHOLD * 1.1)));
+    assert!(is_static_clip(&jitter(STATIC_RMS_THRESHOLD * 0.9)).unwrap());
+    assert!(!is_static_clip(&jitter(STATIC_RMS_THRESHOLD * 1.1)).unwrap());
 
-    // Frames that cannot be compared count as moving: 2 comparable of 3 is below 90%.
     let mut ragged = vec![base.clone(); 3];
     ragged[2].pop();
-    assert!(!is_static_clip(&ragged));
     assert_eq!(
-        rms_displacement(&ragged[2], &base).unwrap_err(),
+        is_static_clip(&ragged).unwrap_err(),
         NormalizeError::FrameLength {
+            frame: 2,
             expected: 10,
             got: 9
         }
@@ -227,9 +225,12 @@ fn procedural_clips_are_not_static_but_a_held_pose_is() {
             .map(|f| n.to_model_slice(f))
             .collect();
         let rest_root = n.to_model(rig.joints[root].rest_position());
-        remove_root_horizontal_motion(&mut frames, root, rest_root);
-        assert!(!is_static_clip(&frames), "{kind:?} clip should move");
+        remove_root_horizontal_motion(&mut frames, root, rest_root).unwrap();
+        assert!(
+            !is_static_clip(&frames).unwrap(),
+            "{kind:?} clip should move"
+        );
         let held = vec![frames[3].clone(); frames.len()];
-        assert!(is_static_clip(&held));
+        assert!(is_static_clip(&held).unwrap());
     }
 }

@@ -195,9 +195,7 @@ fn rest_extent(rig: &Rig) -> f32 {
 fn node_index_of_joint(rig: &Rig) -> Vec<Option<usize>> {
     let mut out = vec![None; rig.joints.len()];
     for (i, &j) in rig.nodes.iter().enumerate() {
-        if let Some(slot) = out.get_mut(j) {
-            *slot = Some(i);
-        }
+        out[j] = Some(i);
     }
     out
 }
@@ -380,13 +378,11 @@ fn top_eigenvector(mut a: [[f64; 4]; 4]) -> [f64; 4] {
 /// (in [`Rig::nodes`] order), and each non-node joint carried rigidly by its nearest node
 /// ancestor, with that ancestor's rotation from [`solve_pose`], translated so the ancestor sits
 /// at its raw position. Non-node joints with no node ancestor stay at rest.
-///
-/// Never fails, because it only passes the network's output through: when [`solve_pose`]
-/// refuses the input (wrong length, non-finite values, a broken rig), non-node joints follow
-/// their anchor by translation only, node positions that are missing stay at rest, and
-/// non-finite values come back as given. Call [`solve_pose`] first to get the error.
-pub fn joint_positions_from_nodes(rig: &Rig, node_positions: &[Vec3]) -> Vec<Vec3> {
-    let solved = solve_pose(rig, node_positions).ok();
+pub fn joint_positions_from_nodes(
+    rig: &Rig,
+    node_positions: &[Vec3],
+) -> Result<Vec<Vec3>, KinematicsError> {
+    let solved = solve_pose(rig, node_positions)?;
     let node_of = node_index_of_joint(rig);
     // The nearest node ancestor-or-self of every joint (parents precede children).
     let mut anchor: Vec<Option<usize>> = Vec::with_capacity(rig.joints.len());
@@ -397,29 +393,19 @@ pub fn joint_positions_from_nodes(rig: &Rig, node_positions: &[Vec3]) -> Vec<Vec
         };
         anchor.push(a);
     }
-    let given = |n: usize| node_positions.get(n).copied();
-    let node_rest = |n: usize| {
-        rig.nodes
-            .get(n)
-            .and_then(|&k| rig.joints.get(k))
-            .map(|k| k.rest_position())
-    };
-    rig.joints
+    let out = rig
+        .joints
         .iter()
         .enumerate()
-        .map(|(j, joint)| match (anchor[j], &solved) {
-            (Some(n), _) if node_of[j] == Some(n) => given(n).unwrap_or(joint.rest_position()),
+        .map(|(j, joint)| match anchor[j] {
+            Some(n) if node_of[j] == Some(n) => node_positions[n],
             // Between a node and this joint every joint keeps its rest local transform, so the
             // solved pose carries it rigidly; shift it by the node's raw-versus-solved offset.
-            // (A solved pose means the rig and the input passed validation.)
-            (Some(n), Some(s)) => s.positions[j] + (node_positions[n] - s.positions[rig.nodes[n]]),
-            (Some(n), None) => match (given(n), node_rest(n)) {
-                (Some(p), Some(r)) => joint.rest_position() + (p - r),
-                _ => joint.rest_position(),
-            },
-            (None, _) => joint.rest_position(),
+            Some(n) => solved.positions[j] + (node_positions[n] - solved.positions[rig.nodes[n]]),
+            None => joint.rest_position(),
         })
-        .collect()
+        .collect();
+    Ok(out)
 }
 
 /// Mean relative bone-length error `|len − len_rest| / len_rest` over the model's node bones

@@ -25,12 +25,24 @@ pub const MIN_DIAGONAL: f32 = 1e-12;
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum NormalizeError {
     /// A frame has a different joint count from the frame it is compared with.
-    #[error("frame has {got} joints, expected {expected}")]
+    #[error("frame {frame}: {got} joints, expected {expected}")]
     FrameLength {
+        /// Index of the frame.
+        frame: usize,
         /// Joint count it should have.
         expected: usize,
         /// Joint count it has.
         got: usize,
+    },
+    /// The root index is outside a frame.
+    #[error("frame {frame}: root joint {root} out of range ({joints} joints)")]
+    RootOutOfRange {
+        /// Index of the frame.
+        frame: usize,
+        /// The root index given.
+        root: usize,
+        /// Joint count of the frame.
+        joints: usize,
     },
 }
 
@@ -114,26 +126,27 @@ impl Normalizer {
 
 /// Drops the root's horizontal motion (DESIGN.md §2): in every frame, subtracts the root's
 /// (x, z) displacement from `rest_root` from all joints, keeping its vertical displacement.
-/// `frames[f][root]` is the root; `rest_root` must be in the same frame as `frames`. Returns
-/// how many frames were shifted: a frame too short to hold `root` is left as it is.
+/// `frames[f][root]` is the root; `rest_root` must be in the same frame as `frames`.
 pub fn remove_root_horizontal_motion(
     frames: &mut [Vec<Vec3>],
     root: usize,
     rest_root: Vec3,
-) -> usize {
-    let mut shifted = 0;
-    for frame in frames.iter_mut() {
+) -> Result<(), NormalizeError> {
+    for (f, frame) in frames.iter_mut().enumerate() {
         let Some(&r) = frame.get(root) else {
-            continue;
+            return Err(NormalizeError::RootOutOfRange {
+                frame: f,
+                root,
+                joints: frame.len(),
+            });
         };
         let d = r - rest_root;
         let shift = Vec3::new(d.x, 0.0, d.z);
         for p in frame.iter_mut() {
             *p -= shift;
         }
-        shifted += 1;
     }
-    shifted
+    Ok(())
 }
 
 /// Root-mean-square joint displacement of `frame` against `first`:
@@ -141,6 +154,7 @@ pub fn remove_root_horizontal_motion(
 pub fn rms_displacement(frame: &[Vec3], first: &[Vec3]) -> Result<f32, NormalizeError> {
     if frame.len() != first.len() {
         return Err(NormalizeError::FrameLength {
+            frame: 0,
             expected: first.len(),
             got: frame.len(),
         });
@@ -159,15 +173,21 @@ pub fn rms_displacement(frame: &[Vec3], first: &[Vec3]) -> Result<f32, Normalize
 /// The paper's static-clip filter: a clip (frames in normalised units) is static when at least
 /// [`STATIC_FRAME_PERCENT`] % of its frames have an RMS displacement against the first frame
 /// below [`STATIC_RMS_THRESHOLD`]. The first frame counts (its displacement is 0). An empty
-/// clip is static: it shows no motion. A frame whose joint count differs from the first frame's
-/// cannot be compared and counts as moving (it is no evidence of stillness).
-pub fn is_static_clip(frames_normalised: &[Vec<Vec3>]) -> bool {
+/// clip is static: it shows no motion.
+pub fn is_static_clip(frames_normalised: &[Vec<Vec3>]) -> Result<bool, NormalizeError> {
     let Some(first) = frames_normalised.first() else {
-        return true;
+        return Ok(true);
     };
-    let still = frames_normalised
-        .iter()
-        .filter(|frame| rms_displacement(frame, first).is_ok_and(|r| r < STATIC_RMS_THRESHOLD))
-        .count();
-    still * 100 >= STATIC_FRAME_PERCENT * frames_normalised.len()
+    let mut still = 0usize;
+    for (f, frame) in frames_normalised.iter().enumerate() {
+        let rms = rms_displacement(frame, first).map_err(|_| NormalizeError::FrameLength {
+            frame: f,
+            expected: first.len(),
+            got: frame.len(),
+        })?;
+        if rms < STATIC_RMS_THRESHOLD {
+            still += 1;
+        }
+    }
+    Ok(still * 100 >= STATIC_FRAME_PERCENT * frames_normalised.len())
 }
