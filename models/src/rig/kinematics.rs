@@ -195,7 +195,9 @@ fn rest_extent(rig: &Rig) -> f32 {
 fn node_index_of_joint(rig: &Rig) -> Vec<Option<usize>> {
     let mut out = vec![None; rig.joints.len()];
     for (i, &j) in rig.nodes.iter().enumerate() {
-        out[j] = Some(i);
+        if let Some(slot) = out.get_mut(j) {
+            *slot = Some(i);
+        }
     }
     out
 }
