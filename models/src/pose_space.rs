@@ -298,7 +298,10 @@ impl PreparedPoseRig {
         match self.node_of_joint.get(joint) {
             None => Err(invalid(
                 field,
-                format!("joint {joint} is out of range (rig has {})", self.rig.joints.len()),
+                format!(
+                    "joint {joint} is out of range (rig has {})",
+                    self.rig.joints.len()
+                ),
             )),
             Some(None) => Err(invalid(
                 field,
@@ -317,10 +320,7 @@ enum Next {
     /// Nothing: the phase's output is the result.
     Done,
     /// Decode the inverted latents to measure reconstruction (Invert).
-    Reconstruct {
-        poses: Vec<Vec<Vec3>>,
-        steps: usize,
-    },
+    Reconstruct { poses: Vec<Vec<Vec3>>, steps: usize },
     /// Decode slerped latents between the two ends (Interpolate).
     Interpolate {
         given: [Option<Vec<f32>>; 2],
@@ -339,8 +339,13 @@ enum Next {
 /// How a job's final engine output maps to a [`JobOutput`].
 enum Finish {
     Poses,
-    Latents { latents: Vec<f32>, poses: Vec<Vec<Vec3>> },
-    Edited { handles: Vec<Handle> },
+    Latents {
+        latents: Vec<f32>,
+        poses: Vec<Vec<Vec3>>,
+    },
+    Edited {
+        handles: Vec<Handle>,
+    },
 }
 
 /// One request in flight.
@@ -430,7 +435,10 @@ impl PoseSpace {
         if n == 0 || n > self.limits.max_nodes {
             return Err(invalid(
                 "rig.nodes",
-                format!("{n} model nodes; the model takes 1..={}", self.limits.max_nodes),
+                format!(
+                    "{n} model nodes; the model takes 1..={}",
+                    self.limits.max_nodes
+                ),
             ));
         }
         let norm = NormalisedRig::new(&rig);
@@ -570,13 +578,8 @@ impl PoseSpace {
                     (job, Next::Done, Finish::Poses)
                 } else {
                     let rows = to_invert.len() / want;
-                    let job = self.engine_job(
-                        rig,
-                        JobKind::Invert { steps },
-                        rows,
-                        0,
-                        Some(to_invert),
-                    )?;
+                    let job =
+                        self.engine_job(rig, JobKind::Invert { steps }, rows, 0, Some(to_invert))?;
                     (job, next, Finish::Poses)
                 }
             }
@@ -663,7 +666,11 @@ impl PoseSpace {
                             sampler: Sampler::Ddim { steps, eta: 0.0 },
                             guidance,
                         };
-                        (self.engine_job(rig, kind, count, seed, None)?, Next::Done, finish)
+                        (
+                            self.engine_job(rig, kind, count, seed, None)?,
+                            Next::Done,
+                            finish,
+                        )
                     }
                 }
             }

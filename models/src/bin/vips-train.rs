@@ -81,8 +81,13 @@ fn main() -> anyhow::Result<()> {
     // SAFETY: set before any other thread starts.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
     let started = std::time::Instant::now();
-    let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), args.rebuild)
-        .context("building the dataset")?;
+    let ds = load_or_build(
+        &args.rigs,
+        &args.cache,
+        &BuildOptions::default(),
+        args.rebuild,
+    )
+    .context("building the dataset")?;
     let r = &ds.report;
     eprintln!(
         "dataset: {} files, {} imported, {} failed, {} without clips, {} clips kept, {} static clips dropped, {} frames, sigma_p {:.5} ({:.1} s)",
@@ -119,7 +124,11 @@ fn main() -> anyhow::Result<()> {
         trainer.step(),
         trainer.wall_s,
         args.rigs.display(),
-        if args.include_dev { "train+dev" } else { "train only" },
+        if args.include_dev {
+            "train+dev"
+        } else {
+            "train only"
+        },
         ds.rigs.len(),
         ds.report.frames,
         std::env::args().skip(1).collect::<Vec<_>>().join(" ")

@@ -189,7 +189,12 @@ mod tests {
         Sample {
             rest: vec![Vec3::ZERO, Vec3::Y, Vec3::new(0.0, 2.0, 0.0), Vec3::X],
             parents: vec![None, Some(0), Some(1), Some(0)],
-            mesh: Some(vec![[0.0; MESH_DIM], [1.0; MESH_DIM], [3.0; MESH_DIM], [5.0; MESH_DIM]]),
+            mesh: Some(vec![
+                [0.0; MESH_DIM],
+                [1.0; MESH_DIM],
+                [3.0; MESH_DIM],
+                [5.0; MESH_DIM],
+            ]),
             offsets: vec![Vec3::ZERO, Vec3::X, Vec3::new(2.0, 0.0, 0.0), Vec3::Z],
         }
     }

@@ -150,7 +150,10 @@ fn clip_offsets(
             .map(|f| {
                 rig.nodes
                     .iter()
-                    .map(|&j| norm.normalizer.to_model(f.get(j).copied().unwrap_or(Vec3::ZERO)))
+                    .map(|&j| {
+                        norm.normalizer
+                            .to_model(f.get(j).copied().unwrap_or(Vec3::ZERO))
+                    })
                     .collect()
             })
             .collect();

@@ -24,13 +24,14 @@ pub struct ManifestEntry {
 /// Parses the manifest text; columns are found by their header names.
 pub fn parse_manifest(text: &str) -> Result<Vec<ManifestEntry>, DataError> {
     let mut lines = text.lines().enumerate();
-    let header: Vec<&str> = lines
-        .next()
-        .map(|(_, h)| h.split('\t').collect())
-        .ok_or(DataError::Manifest {
-            line: 1,
-            reason: "empty manifest".into(),
-        })?;
+    let header: Vec<&str> =
+        lines
+            .next()
+            .map(|(_, h)| h.split('\t').collect())
+            .ok_or(DataError::Manifest {
+                line: 1,
+                reason: "empty manifest".into(),
+            })?;
     let col = |name: &str| {
         header
             .iter()

@@ -102,8 +102,8 @@ pub fn load(dir: &Path, stem: &str, key: &str) -> Result<Option<Dataset>, DataEr
     if header.version != CACHE_VERSION || header.key != key {
         return Ok(None);
     }
-    let tensors =
-        candle_core::safetensors::load(&st_path, &Device::Cpu).map_err(|e| cache_err(&st_path, e))?;
+    let tensors = candle_core::safetensors::load(&st_path, &Device::Cpu)
+        .map_err(|e| cache_err(&st_path, e))?;
     let mut ds = header.dataset;
     for (i, r) in ds.rigs.iter_mut().enumerate() {
         fill_rig(r, i, &tensors).map_err(|e| cache_err(&st_path, e))?;
@@ -127,11 +127,16 @@ fn fill_rig(r: &mut RigRecord, i: usize, t: &HashMap<String, Tensor>) -> Result<
     r.rest = triples(get("rest")?)?;
     let j = r.rest.len();
     if j != r.parents.len() {
-        return Err(format!("rig {i}: {j} rest nodes but {} parents", r.parents.len()));
+        return Err(format!(
+            "rig {i}: {j} rest nodes but {} parents",
+            r.parents.len()
+        ));
     }
     let all = triples(get("offsets")?)?;
     if j == 0 || all.len() % j != 0 {
-        return Err(format!("rig {i}: offsets do not split into {j}-node frames"));
+        return Err(format!(
+            "rig {i}: offsets do not split into {j}-node frames"
+        ));
     }
     r.offsets = all.chunks_exact(j).map(|c| c.to_vec()).collect();
     if r.mesh.is_some() {
@@ -173,7 +178,10 @@ mod tests {
                     start: 0,
                     len: 2,
                 }],
-                offsets: vec![vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], vec![[7.0; 3], [8.0; 3]]],
+                offsets: vec![
+                    vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
+                    vec![[7.0; 3], [8.0; 3]],
+                ],
             }],
             sigma_p: 0.05,
             report: BuildReport::default(),
@@ -187,7 +195,10 @@ mod tests {
         save(&ds, dir.path(), "ds", "k1").unwrap();
         let back = load(dir.path(), "ds", "k1").unwrap().expect("cache hit");
         assert_eq!(back, ds);
-        assert!(load(dir.path(), "ds", "k2").unwrap().is_none(), "other key is stale");
+        assert!(
+            load(dir.path(), "ds", "k2").unwrap().is_none(),
+            "other key is stale"
+        );
         assert!(load(dir.path(), "nope", "k1").unwrap().is_none());
     }
 }

@@ -150,7 +150,12 @@ mod tests {
         for (fa, fb) in a.iter().zip(&b) {
             for d in (0..SKELETON_DIM).filter(|d| !(BONE_DIRECTION..BONE_DIRECTION + 3).contains(d))
             {
-                assert!((fa[d] - fb[d]).abs() < 1e-5, "dim {d}: {} vs {}", fa[d], fb[d]);
+                assert!(
+                    (fa[d] - fb[d]).abs() < 1e-5,
+                    "dim {d}: {} vs {}",
+                    fa[d],
+                    fb[d]
+                );
             }
         }
     }

@@ -91,7 +91,7 @@ impl DenoiserConfig {
                 format!("{} is not in 2..={MAX_WIDTH}", self.d_model),
             );
         }
-        if self.heads == 0 || self.d_model % self.heads != 0 {
+        if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return bad(
                 "heads",
                 format!(

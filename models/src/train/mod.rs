@@ -5,5 +5,3 @@ pub mod optim;
 pub mod trainer;
 
 pub use trainer::{TrainConfig, TrainError, Trainer};
-
-

@@ -151,8 +151,10 @@ impl AdamW {
     /// Restores the moments saved by [`AdamW::state`] and the step count.
     pub fn restore(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            let (Some(m), Some(v)) = (state.get(&format!("m.{name}")), state.get(&format!("v.{name}")))
-            else {
+            let (Some(m), Some(v)) = (
+                state.get(&format!("m.{name}")),
+                state.get(&format!("v.{name}")),
+            ) else {
                 candle_core::bail!("optimiser state has no moments for {name}");
             };
             self.m[i] = m.clone();

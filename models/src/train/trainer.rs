@@ -106,8 +106,8 @@ impl Default for TrainConfig {
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
 /// standard deviation floored so constant dimensions do not blow up).
 pub fn feature_stats<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> (Vec<f32>, Vec<f32>) {
-    let mut sum = vec![0f64; FEATURE_DIM];
-    let mut sq = vec![0f64; FEATURE_DIM];
+    let mut sum = [0f64; FEATURE_DIM];
+    let mut sq = [0f64; FEATURE_DIM];
     let mut n = 0f64;
     for r in rigs {
         let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
@@ -398,7 +398,10 @@ impl Trainer {
         let mut smooth = None::<f32>;
         while self.opt.step < self.cfg.optim.total {
             if start.elapsed().as_secs_f64() > budget_s {
-                eprintln!("time budget of {budget_s:.0} s reached at step {}", self.opt.step);
+                eprintln!(
+                    "time budget of {budget_s:.0} s reached at step {}",
+                    self.opt.step
+                );
                 break;
             }
             let (loss, gnorm, lr) = self.train_step()?;
@@ -406,7 +409,7 @@ impl Trainer {
             smooth = Some(smooth.map_or(loss, |s| 0.98 * s + 0.02 * loss));
             self.wall_s = wall0 + start.elapsed().as_secs_f64();
             let step = self.opt.step;
-            if step % self.cfg.log_every == 0 {
+            if step.is_multiple_of(self.cfg.log_every) {
                 let rate = window_steps as f64 / window.elapsed().as_secs_f64().max(1e-9);
                 let total = self.cfg.optim.total;
                 let bar = progress_bar(step, total, 24);
@@ -418,12 +421,11 @@ impl Trainer {
                 window = Instant::now();
                 window_steps = 0;
             }
-            if step % self.cfg.eval_every == 0 {
-                if let Some(d) = self.dev_loss()? {
+            if step.is_multiple_of(self.cfg.eval_every)
+                && let Some(d) = self.dev_loss()? {
                     eprintln!("eval step {step}: dev loss {d:.4}");
                 }
-            }
-            if step % self.cfg.checkpoint_every == 0 {
+            if step.is_multiple_of(self.cfg.checkpoint_every) {
                 self.checkpoint()?;
             }
         }
@@ -475,7 +477,9 @@ impl Trainer {
         };
         let state: CheckpointState = serde_json::from_str(&text).map_err(|e| err(&e))?;
         if state.config.model != self.cfg.model {
-            return Err(err(&"checkpoint architecture differs from the requested one"));
+            return Err(err(
+                &"checkpoint architecture differs from the requested one",
+            ));
         }
         self.varmap
             .load(dir.join("weights.safetensors"))
