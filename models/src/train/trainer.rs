@@ -422,9 +422,10 @@ impl Trainer {
                 window_steps = 0;
             }
             if step.is_multiple_of(self.cfg.eval_every)
-                && let Some(d) = self.dev_loss()? {
-                    eprintln!("eval step {step}: dev loss {d:.4}");
-                }
+                && let Some(d) = self.dev_loss()?
+            {
+                eprintln!("eval step {step}: dev loss {d:.4}");
+            }
             if step.is_multiple_of(self.cfg.checkpoint_every) {
                 self.checkpoint()?;
             }
