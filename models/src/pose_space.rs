@@ -226,6 +226,28 @@ impl PreparedPoseRig {
         self.norm.rest.len()
     }
 
+    /// Normalised rest positions of the nodes (the model's frame).
+    pub fn rest_normalised(&self) -> &[Vec3] {
+        &self.norm.rest
+    }
+
+    /// The rig's normaliser (scene frame ↔ model frame).
+    pub fn normalizer(&self) -> &crate::rig::normalize::Normalizer {
+        &self.norm.normalizer
+    }
+
+    /// The model-node positions of a pose given for every joint, in the normalised frame.
+    pub fn nodes_normalised(&self, pose: &[Vec3]) -> Vec<[f32; 3]> {
+        self.rig
+            .nodes
+            .iter()
+            .map(|&j| {
+                let p = pose.get(j).copied().unwrap_or(Vec3::ZERO);
+                self.norm.normalizer.to_model(p).to_array()
+            })
+            .collect()
+    }
+
     /// Approximate bytes held (for cache accounting).
     pub fn approx_bytes(&self) -> usize {
         self.net.tensor_bytes() + self.nodes() * 64
@@ -253,7 +275,7 @@ impl PreparedPoseRig {
     }
 
     /// World positions of every joint from x0 rows (`rows × nodes × 3`).
-    fn poses_of(&self, x0: &[f32], sigma_p: f32) -> Vec<Vec<Vec3>> {
+    fn poses_of(&self, x0: &[f32], sigma_p: f32) -> Result<Vec<Vec<Vec3>>, ModelError> {
         let n = self.nodes();
         x0.chunks_exact(n * 3)
             .map(|row| {
@@ -267,6 +289,7 @@ impl PreparedPoseRig {
                     })
                     .collect();
                 joint_positions_from_nodes(&self.rig, &nodes)
+                    .map_err(|e| ModelError::Internal(format!("pose out of the network: {e}")))
             })
             .collect()
     }
@@ -275,7 +298,10 @@ impl PreparedPoseRig {
         match self.node_of_joint.get(joint) {
             None => Err(invalid(
                 field,
-                format!("joint {joint} is out of range (rig has {})", self.rig.joints.len()),
+                format!(
+                    "joint {joint} is out of range (rig has {})",
+                    self.rig.joints.len()
+                ),
             )),
             Some(None) => Err(invalid(
                 field,
@@ -294,10 +320,7 @@ enum Next {
     /// Nothing: the phase's output is the result.
     Done,
     /// Decode the inverted latents to measure reconstruction (Invert).
-    Reconstruct {
-        poses: Vec<Vec<Vec3>>,
-        steps: usize,
-    },
+    Reconstruct { poses: Vec<Vec<Vec3>>, steps: usize },
     /// Decode slerped latents between the two ends (Interpolate).
     Interpolate {
         given: [Option<Vec<f32>>; 2],
@@ -316,8 +339,13 @@ enum Next {
 /// How a job's final engine output maps to a [`JobOutput`].
 enum Finish {
     Poses,
-    Latents { latents: Vec<f32>, poses: Vec<Vec<Vec3>> },
-    Edited { handles: Vec<Handle> },
+    Latents {
+        latents: Vec<f32>,
+        poses: Vec<Vec<Vec3>>,
+    },
+    Edited {
+        handles: Vec<Handle>,
+    },
 }
 
 /// One request in flight.
@@ -407,7 +435,10 @@ impl PoseSpace {
         if n == 0 || n > self.limits.max_nodes {
             return Err(invalid(
                 "rig.nodes",
-                format!("{n} model nodes; the model takes 1..={}", self.limits.max_nodes),
+                format!(
+                    "{n} model nodes; the model takes 1..={}",
+                    self.limits.max_nodes
+                ),
             ));
         }
         let norm = NormalisedRig::new(&rig);
@@ -547,13 +578,8 @@ impl PoseSpace {
                     (job, Next::Done, Finish::Poses)
                 } else {
                     let rows = to_invert.len() / want;
-                    let job = self.engine_job(
-                        rig,
-                        JobKind::Invert { steps },
-                        rows,
-                        0,
-                        Some(to_invert),
-                    )?;
+                    let job =
+                        self.engine_job(rig, JobKind::Invert { steps }, rows, 0, Some(to_invert))?;
                     (job, next, Finish::Poses)
                 }
             }
@@ -640,7 +666,11 @@ impl PoseSpace {
                             sampler: Sampler::Ddim { steps, eta: 0.0 },
                             guidance,
                         };
-                        (self.engine_job(rig, kind, count, seed, None)?, Next::Done, finish)
+                        (
+                            self.engine_job(rig, kind, count, seed, None)?,
+                            Next::Done,
+                            finish,
+                        )
                     }
                 }
             }
@@ -773,7 +803,7 @@ impl PoseSpace {
             .job
             .into_output()
             .ok_or_else(|| ModelError::Internal("job has no output".into()))?;
-        let poses = rig.poses_of(&out, sigma);
+        let poses = rig.poses_of(&out, sigma)?;
         Ok(match job.finish {
             Finish::Poses => JobOutput::Poses { poses },
             Finish::Latents {

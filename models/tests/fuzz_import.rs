@@ -12,15 +12,17 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use import_util::*;
 use models::rig::import::{ImportOptions, import_rig};
+use models::rig::procedural::{self, Creature};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 const SEED: u64 = 0x5EED_2026;
+/// Cases in CI; `VIPS_FUZZ_CASES` runs more (a longer local search).
 const CASES: usize = 12_000;
 
 /// Valid inputs to mutate: the reference rig and variants that reach other code paths, each as
-/// GLB and as JSON with a data: URI.
+/// GLB and as JSON with a data: URI, and two procedural creatures as the exporter writes them.
 fn seeds() -> Vec<Vec<u8>> {
     let mut variants = vec![reference_rig()];
 
@@ -57,10 +59,15 @@ fn seeds() -> Vec<Vec<u8>> {
         .push(json!({"name": "Gun", "mesh": 2, "matrix": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0.5,1]}));
     variants.push(multi);
 
-    variants
+    let mut out: Vec<Vec<u8>> = variants
         .iter()
         .flat_map(|g| [g.to_glb(), g.to_json()])
-        .collect()
+        .collect();
+    // Exporter-written procedural creatures (the smallest two, to keep cases fast).
+    for kind in [Creature::Snake, Creature::Bird] {
+        out.push(procedural::glb(kind, 1).expect("procedural export"));
+    }
+    out
 }
 
 /// Byte values that tend to hit edge cases in lengths, counts and floats.
@@ -218,9 +225,14 @@ fn no_input_panics() {
         import_rig(s, "seed", &ImportOptions::default()).expect("seeds are valid rigs");
     }
     let opts = ImportOptions::default();
+    let cases = std::env::var("VIPS_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(CASES)
+        .max(CASES);
     let mut panics = Vec::new();
     let (mut ok, mut err) = (0usize, 0usize);
-    for i in 0..CASES {
+    for i in 0..cases {
         let (bytes, kind) = case(i, &seeds);
         match catch_unwind(AssertUnwindSafe(|| import_rig(&bytes, "fuzz", &opts))) {
             Ok(Ok(_)) => ok += 1,
@@ -233,7 +245,7 @@ fn no_input_panics() {
         }
     }
     eprintln!(
-        "fuzz: {CASES} cases, {ok} imported, {err} refused, {} panicked",
+        "fuzz: {cases} cases, {ok} imported, {err} refused, {} panicked",
         panics.len()
     );
     assert!(
@@ -242,7 +254,7 @@ fn no_input_panics() {
     );
     // The mutations must reach the importer's later stages, not only the container checks.
     assert!(
-        ok > CASES / 20,
+        ok > cases / 20,
         "only {ok} mutated inputs imported; the mutations are too blunt"
     );
 }

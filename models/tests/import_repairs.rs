@@ -291,3 +291,16 @@ fn draco_files_can_import_as_skeleton_only() {
     assert!(warning(&rig, "mesh_undecodable").contains("KHR_draco_mesh_compression"));
     assert_eq!(rig.clips[0].frames.len(), 11);
 }
+
+#[test]
+fn huge_keyframe_times_are_capped_not_overflowed() {
+    let mut g = reference_rig();
+    let times = g.push_f32(&[0.0, 3.0e38], "SCALAR");
+    g.animations[0]["samplers"][0]["input"] = json!(times);
+    let rig = import(&g);
+    assert_eq!(
+        rig.clips[0].frames.len(),
+        ImportOptions::default().max_frames_per_clip
+    );
+    assert!(warning(&rig, "clip_truncated").contains("Bend"));
+}

@@ -150,14 +150,22 @@ fn clip_offsets(
             .map(|f| {
                 rig.nodes
                     .iter()
-                    .map(|&j| norm.normalizer.to_model(f.get(j).copied().unwrap_or(Vec3::ZERO)))
+                    .map(|&j| {
+                        norm.normalizer
+                            .to_model(f.get(j).copied().unwrap_or(Vec3::ZERO))
+                    })
                     .collect()
             })
             .collect();
-        if let Some(r) = root {
-            remove_root_horizontal_motion(&mut frames, r, norm.rest[r]);
+        // Frames all have one entry per node, so neither call can fail; a clip that somehow
+        // did is dropped rather than trained on.
+        if let Some(r) = root
+            && remove_root_horizontal_motion(&mut frames, r, norm.rest[r]).is_err()
+        {
+            continue;
         }
-        if frames.is_empty() || (opts.filter_static && is_static_clip(&frames)) {
+        let is_static = is_static_clip(&frames).unwrap_or(true);
+        if frames.is_empty() || (opts.filter_static && is_static) {
             report.clips_static += usize::from(!frames.is_empty());
             continue;
         }
@@ -191,7 +199,10 @@ pub fn build_dataset(
     };
     let import_opts = ImportOptions {
         fps: opts.fps,
-        ..ImportOptions::dataset()
+        // Draco-compressed meshes cannot be decoded here; their skeletons and clips are still
+        // good training data.
+        skeleton_only_if_mesh_undecodable: true,
+        ..ImportOptions::default()
     };
     let mut rigs = Vec::new();
     for entry in entries {

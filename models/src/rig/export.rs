@@ -26,6 +26,9 @@ use super::types::{Mesh, Rig, Trs};
 /// Most poses one export takes (10k keyframes of a 256-joint rig is about 100 MB).
 pub const MAX_POSES: usize = 10_000;
 
+/// Highest keyframe rate accepted (keeps key times distinct and meaningful in f32).
+pub const MAX_FPS: f32 = 1000.0;
+
 /// Influences per vertex written to `JOINTS_0`/`WEIGHTS_0`: the strongest ones, renormalised.
 pub const MAX_INFLUENCES: usize = 4;
 
@@ -35,7 +38,7 @@ const IDENTITY_TOLERANCE: f32 = 1e-6;
 /// Options of an export.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExportOptions {
-    /// Keyframe rate: pose `k` is keyed at `k / fps` seconds. Must be finite and positive.
+    /// Keyframe rate: pose `k` is keyed at `k / fps` seconds. Must be in (0, [`MAX_FPS`]].
     pub fps: f32,
     /// Name of the animation clip.
     pub clip_name: String,
@@ -53,8 +56,8 @@ impl Default for ExportOptions {
 /// Why an export was refused.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ExportError {
-    /// `fps` is not finite and positive.
-    #[error("fps must be finite and positive, got {0}")]
+    /// `fps` is not finite, positive and at most [`MAX_FPS`].
+    #[error("fps must be in (0, {MAX_FPS}], got {0}")]
     BadFps(f32),
     /// Too many poses for one export.
     #[error("{got} poses, at most {MAX_POSES} per export")]
@@ -115,7 +118,7 @@ fn check_poses(
     poses: &[Vec<Trs>],
     opts: &ExportOptions,
 ) -> Result<Vec<Vec<Trs>>, ExportError> {
-    if !(opts.fps.is_finite() && opts.fps > 0.0) {
+    if !(opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= MAX_FPS) {
         return Err(ExportError::BadFps(opts.fps));
     }
     if poses.len() > MAX_POSES {
@@ -158,7 +161,7 @@ fn check_poses(
     Ok(out)
 }
 
-/// The glTF node of each joint in the file being written, checked for duplicates.
+/// Refuses two joints that name the same glTF node (their channels would collide).
 fn check_distinct(nodes: &[usize]) -> Result<(), ExportError> {
     let mut seen = BTreeMap::new();
     for (j, &node) in nodes.iter().enumerate() {
@@ -171,8 +174,8 @@ fn check_distinct(nodes: &[usize]) -> Result<(), ExportError> {
     Ok(())
 }
 
-/// Appends the clip (when there are keys) to `doc`, with its data in buffer `buffer` = `bin`.
-/// `targets[j]` is the glTF node of joint `j`.
+/// Appends the clip (when there are keys) through `w`: one shared time accessor and T/R/S
+/// outputs per joint, LINEAR. `targets[j]` is the glTF node of joint `j`.
 fn append_animation(
     w: &mut BinWriter<'_>,
     targets: &[usize],
@@ -247,9 +250,9 @@ fn source_err(msg: impl Into<String>) -> ExportError {
     ExportError::Source(msg.into())
 }
 
-/// Splits the source into (document, BIN data, index of the buffer the BIN chunk backs). A
-/// source without a BIN chunk (a .gltf, or a GLB with only URI buffers) gets a new buffer 0 and
-/// every existing buffer reference moves up by one.
+/// Splits the source into its document and the data of buffer 0, the buffer the output's BIN
+/// chunk backs. A source without a BIN chunk (a .gltf, or a GLB with only URI buffers) gets a
+/// new buffer 0: every `data:` URI buffer is decoded into it, and the other buffers move up.
 fn open_source(src: &[u8]) -> Result<(Map<String, Value>, Vec<u8>), ExportError> {
     let (json, bin) = if glb::is_glb(src) {
         let parts = glb::read_glb(src)?;
@@ -274,47 +277,156 @@ fn open_source(src: &[u8]) -> Result<(Map<String, Value>, Vec<u8>), ExportError>
                     "buffers[0] has a uri although the GLB has a BIN chunk",
                 ));
             }
-            let declared = first
-                .get("byteLength")
-                .and_then(Value::as_u64)
-                .ok_or_else(|| source_err("buffers[0].byteLength missing"))?;
-            let declared = usize::try_from(declared)
-                .ok()
-                .filter(|&d| d <= bin.len())
-                .ok_or_else(|| source_err("buffers[0].byteLength exceeds the BIN chunk"))?;
+            let declared = declared_length(first, 0)?;
+            if declared > bin.len() {
+                return Err(source_err("buffers[0].byteLength exceeds the BIN chunk"));
+            }
             bin.truncate(declared);
             bin
         }
-        None => {
-            shift_buffer_references(&mut doc);
-            array_mut(&mut doc, "buffers").insert(0, json!({"byteLength": 0}));
-            Vec::new()
-        }
+        None => merge_data_uri_buffers(&mut doc)?,
     };
     Ok((doc, bin))
 }
 
-/// Moves every buffer index in `bufferViews` (including extension blocks such as
-/// EXT_meshopt_compression) up by one, to make room for a new buffer 0.
-fn shift_buffer_references(doc: &mut Map<String, Value>) {
-    let Some(Value::Array(views)) = doc.get_mut("bufferViews") else {
-        return;
-    };
-    for view in views.iter_mut().filter_map(Value::as_object_mut) {
-        bump(view.get_mut("buffer"));
-        if let Some(Value::Object(exts)) = view.get_mut("extensions") {
-            for ext in exts.values_mut().filter_map(Value::as_object_mut) {
-                bump(ext.get_mut("buffer"));
+fn declared_length(buffer: &Map<String, Value>, index: usize) -> Result<usize, ExportError> {
+    buffer
+        .get("byteLength")
+        .and_then(Value::as_u64)
+        .and_then(|d| usize::try_from(d).ok())
+        .ok_or_else(|| source_err(format!("buffers[{index}].byteLength missing")))
+}
+
+/// The bytes of a base64 `data:` URI, or `None` for any other URI.
+fn decode_data_uri(uri: &str) -> Option<Result<Vec<u8>, String>> {
+    use base64::Engine;
+    let rest = uri.strip_prefix("data:")?;
+    let (header, data) = rest.split_once(',')?;
+    if !header.ends_with(";base64") {
+        return Some(Err("data URI is not base64".into()));
+    }
+    Some(
+        base64::engine::general_purpose::STANDARD
+            .decode(data)
+            .map_err(|e| e.to_string()),
+    )
+}
+
+/// Builds a new buffer 0 from every `data:` URI buffer (each 4-byte aligned) and renumbers
+/// the buffer views (and buffer indices in their extensions, such as EXT_meshopt_compression)
+/// to match. Buffers with other URIs are kept after it. Returns the new buffer 0's data.
+fn merge_data_uri_buffers(doc: &mut Map<String, Value>) -> Result<Vec<u8>, ExportError> {
+    let old = std::mem::take(array_mut(doc, "buffers"));
+    let mut bin = Vec::new();
+    let mut kept = vec![json!({"byteLength": 0})];
+    // Old buffer index → (new index, byte offset inside it).
+    let mut moved = Vec::with_capacity(old.len());
+    for (i, buffer) in old.into_iter().enumerate() {
+        let uri = buffer.get("uri").and_then(Value::as_str);
+        match uri.and_then(decode_data_uri) {
+            Some(decoded) => {
+                let mut data = decoded.map_err(|e| source_err(format!("buffers[{i}]: {e}")))?;
+                let declared = buffer
+                    .as_object()
+                    .map_or(Ok(data.len()), |b| declared_length(b, i))?;
+                if declared > data.len() {
+                    return Err(source_err(format!(
+                        "buffers[{i}].byteLength {declared} exceeds its {} bytes",
+                        data.len()
+                    )));
+                }
+                data.truncate(declared);
+                while !bin.len().is_multiple_of(4) {
+                    bin.push(0);
+                }
+                moved.push((0u64, bin.len() as u64));
+                bin.extend_from_slice(&data);
+            }
+            None => {
+                moved.push((kept.len() as u64, 0));
+                kept.push(buffer);
             }
         }
     }
+    *array_mut(doc, "buffers") = kept;
+    let relocate = |block: &mut Map<String, Value>, what: &str| -> Result<(), ExportError> {
+        let Some(old) = block.get("buffer").and_then(Value::as_u64) else {
+            return Ok(());
+        };
+        let &(index, offset) = usize::try_from(old)
+            .ok()
+            .and_then(|o| moved.get(o))
+            .ok_or_else(|| source_err(format!("{what}: buffer {old} out of range")))?;
+        block.insert("buffer".into(), json!(index));
+        if offset > 0 {
+            let at = block.get("byteOffset").and_then(Value::as_u64).unwrap_or(0);
+            block.insert("byteOffset".into(), json!(at + offset));
+        }
+        Ok(())
+    };
+    if let Some(Value::Array(views)) = doc.get_mut("bufferViews") {
+        for (k, view) in views.iter_mut().enumerate() {
+            let Some(view) = view.as_object_mut() else {
+                continue;
+            };
+            let what = format!("bufferViews[{k}]");
+            relocate(view, &what)?;
+            if let Some(Value::Object(exts)) = view.get_mut("extensions") {
+                for ext in exts.values_mut().filter_map(Value::as_object_mut) {
+                    relocate(ext, &what)?;
+                }
+            }
+        }
+    }
+    Ok(bin)
 }
 
-fn bump(v: Option<&mut Value>) {
-    if let Some(v) = v
-        && let Some(i) = v.as_u64()
-    {
-        *v = json!(i + 1);
+/// Removes `skin.skeleton` where it is not a common root of the skin's joints. The property is
+/// optional and the importer ignores it, but a wrong one is a validator error (many exporters
+/// write it), and DCC tools may pick the wrong armature root from it.
+fn drop_invalid_skeletons(doc: &mut Map<String, Value>) {
+    let nodes = doc.get("nodes").and_then(Value::as_array);
+    let count = nodes.map_or(0, Vec::len);
+    let mut parent = vec![None; count];
+    for (i, node) in nodes.into_iter().flatten().enumerate() {
+        let children = node.get("children").and_then(Value::as_array);
+        for c in children.into_iter().flatten().filter_map(Value::as_u64) {
+            if let Some(slot) = usize::try_from(c).ok().and_then(|c| parent.get_mut(c)) {
+                *slot = Some(i);
+            }
+        }
+    }
+    // Whether `root` is `node` or one of its ancestors (bounded walk: cycles end it).
+    let under = |node: usize, root: usize| {
+        let mut at = Some(node);
+        for _ in 0..=count {
+            match at {
+                Some(n) if n == root => return true,
+                Some(n) => at = parent.get(n).copied().flatten(),
+                None => return false,
+            }
+        }
+        false
+    };
+    let Some(Value::Array(skins)) = doc.get_mut("skins") else {
+        return;
+    };
+    for skin in skins.iter_mut().filter_map(Value::as_object_mut) {
+        let Some(root) = skin.get("skeleton").and_then(Value::as_u64) else {
+            continue;
+        };
+        let joints = skin.get("joints").and_then(Value::as_array);
+        let valid = usize::try_from(root).is_ok_and(|root| {
+            root < count
+                && joints
+                    .into_iter()
+                    .flatten()
+                    .filter_map(Value::as_u64)
+                    .all(|j| usize::try_from(j).is_ok_and(|j| under(j, root)))
+        });
+        if !valid {
+            skin.remove("skeleton");
+        }
     }
 }
 
@@ -385,6 +497,7 @@ fn append_to_source(
             .ok_or_else(|| source_err(format!("joint node {t} not in nodes ({count})")))?;
         node_matrix_to_trs(node, t)?;
     }
+    drop_invalid_skeletons(&mut doc);
     {
         let mut w = BinWriter::new(&mut doc, &mut bin, 0);
         append_animation(&mut w, &targets, keys, opts);

@@ -2,4 +2,6 @@
 
 pub mod ema;
 pub mod optim;
-// pub mod trainer; (joins with the data builder)
+pub mod trainer;
+
+pub use trainer::{TrainConfig, TrainError, Trainer};

@@ -30,7 +30,7 @@ impl Gltf {
         kind: &str,
         normalized: bool,
     ) -> usize {
-        while self.bin.len() % 4 != 0 {
+        while !self.bin.len().is_multiple_of(4) {
             self.bin.push(0);
         }
         self.views
@@ -103,11 +103,11 @@ impl Gltf {
 /// Packs JSON and BIN chunks into a GLB container.
 pub fn glb(json: &[u8], bin: &[u8]) -> Vec<u8> {
     let mut j = json.to_vec();
-    while j.len() % 4 != 0 {
+    while !j.len().is_multiple_of(4) {
         j.push(b' ');
     }
     let mut b = bin.to_vec();
-    while b.len() % 4 != 0 {
+    while !b.len().is_multiple_of(4) {
         b.push(0);
     }
     let mut out = Vec::new();
@@ -192,7 +192,7 @@ pub fn reference_rig() -> Gltf {
         .flat_map(|p| Mat4::from_translation(-Vec3::from_array(*p)).to_cols_array())
         .collect();
     let ibm = g.push_f32(&ibm, "MAT4");
-    let (s, t, r) = armature().to_scale_rotation_translation();
+    let (s, r, t) = armature().to_scale_rotation_translation();
     g.nodes = vec![
         json!({"name": "Armature", "children": [HIPS, BODY], "scale": s.to_array(), "rotation": r.to_array(), "translation": t.to_array()}),
         json!({"name": "Hips", "children": [SPINE, CTRL]}),

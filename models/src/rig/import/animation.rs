@@ -9,7 +9,7 @@ use glam::{Mat4, Quat, Vec3};
 
 use super::accessor;
 use super::container::Document;
-use super::error::ImportError;
+use super::error::{ImportError, lookup};
 use super::scene::{Scene, unit_quat};
 use super::warn::Warnings;
 use crate::rig::types::{Clip, Joint, Trs};
@@ -86,8 +86,9 @@ impl Channel {
                 out.copy_from_slice(&a.slerp(b, u).normalize().to_array());
             }
             Interp::Linear => {
-                for c in 0..n {
-                    out[c] = self.key(i)[c] * (1.0 - u) + self.key(j)[c] * u;
+                let (a, b) = (self.key(i), self.key(j));
+                for ((o, x), y) in out.iter_mut().zip(a).zip(b) {
+                    *o = x * (1.0 - u) + y * u;
                 }
             }
             Interp::Cubic => {
@@ -98,11 +99,9 @@ impl Channel {
                 let h11 = u3 - u2;
                 let out_tan = &self.values[(3 * i + 2) * n..(3 * i + 3) * n];
                 let in_tan = &self.values[(3 * j) * n..(3 * j + 1) * n];
-                for c in 0..n {
-                    out[c] = h00 * self.key(i)[c]
-                        + h10 * td * out_tan[c]
-                        + h01 * self.key(j)[c]
-                        + h11 * td * in_tan[c];
+                let (a, b) = (self.key(i), self.key(j));
+                for (c, o) in out.iter_mut().take(n).enumerate() {
+                    *o = h00 * a[c] + h10 * td * out_tan[c] + h01 * b[c] + h11 * td * in_tan[c];
                 }
                 if n == 4 {
                     let q = Quat::from_slice(&out[..]);
@@ -149,15 +148,9 @@ fn decode_channel(
             len: node_count,
         });
     }
-    let sampler = anim
-        .samplers
-        .get(ch.sampler)
-        .ok_or_else(|| ImportError::BadReference {
-            what: format!("animation {ai} channel {ci}"),
-            kind: "sampler",
-            index: ch.sampler,
-            len: anim.samplers.len(),
-        })?;
+    let sampler = lookup(&anim.samplers, ch.sampler, "sampler", || {
+        format!("animation {ai} channel {ci}")
+    })?;
     let interp = match sampler.interpolation.as_deref() {
         None | Some("LINEAR") => Interp::Linear,
         Some("STEP") => Interp::Step,
@@ -297,7 +290,9 @@ pub(crate) fn sample_clips(
             .filter_map(|c| c.times.last().copied())
             .fold(0.0f32, f32::max)
             .max(0.0);
-        let want = (f64::from(duration) * f64::from(sampling.fps) + 1e-4).floor() as u64 + 1;
+        // `as` saturates for huge (finite) times; the cap below then applies.
+        let want = ((f64::from(duration) * f64::from(sampling.fps) + 1e-4).floor() as u64)
+            .saturating_add(1);
         let mut frames_n = usize::try_from(want).unwrap_or(usize::MAX);
         if frames_n > sampling.max_frames_per_clip {
             truncated.push(format!(

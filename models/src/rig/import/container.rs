@@ -236,7 +236,7 @@ mod tests {
 
     fn glb(json: &[u8], bin: Option<&[u8]>) -> Vec<u8> {
         let mut j = json.to_vec();
-        while j.len() % 4 != 0 {
+        while !j.len().is_multiple_of(4) {
             j.push(b' ');
         }
         let mut out = Vec::new();
