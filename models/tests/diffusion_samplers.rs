@@ -217,6 +217,7 @@ fn ddim_inversion_round_trips() {
         .zip(&x0[30..60])
         .map(|(a, b)| a - b)
         .collect::<Vec<_>>());
+    eprintln!("round trip: err {err}, spread {spread}");
     assert!(spread > 0.05, "samples do not differ (spread {spread})");
     assert!(
         err < 0.05 * spread,
@@ -229,6 +230,7 @@ fn ddim_inversion_round_trips() {
     let z1 = diffusion::invert(&m, &r, x0.clone(), 4, 1).unwrap();
     let x1 = diffusion::decode(&m, &r, z1, 4, steps).unwrap();
     let err1 = rms(&x0.iter().zip(&x1).map(|(a, b)| a - b).collect::<Vec<_>>());
+    eprintln!("noise err {zerr}, 1-step err {err1}");
     assert!(
         err1 > 2.0 * err,
         "1-step inversion {err1} vs {steps}-step {err}"
@@ -269,6 +271,7 @@ fn guidance_reduces_the_handle_energy() {
     let energy =
         |x: &[f32]| -> f32 { x.chunks(30).map(|p| g.energy(p, r.rest())).sum::<f32>() / 4.0 };
     let (ef, eg) = (energy(&free), energy(&guided));
+    eprintln!("energy guided {eg} unguided {ef}");
     assert!(eg < 0.5 * ef, "guided energy {eg} vs unguided {ef}");
     // Zero scale is the unguided sampler exactly (same seed, same rows).
     let mut zero = g.clone();
@@ -428,4 +431,35 @@ fn jobs_reject_bad_specs() {
     let mut job = Job::new(r.clone(), spec(JobKind::Sample(Sampler::Ddpm), 1, None), &s).unwrap();
     let other = Schedule::cosine(50).unwrap();
     assert!(step_jobs(&m, &other, &mut [&mut job]).is_err());
+}
+
+#[test]
+fn large_batches_are_sliced_without_changing_results() {
+    // 50 rows × 50 nodes = 2500 tokens > FORWARD_TOKENS: the engine runs two slices.
+    let m = model(16);
+    let r = rig(&m, 50, 17);
+    let rows = 50;
+    assert!(rows * 50 > diffusion::engine::FORWARD_TOKENS);
+    let spec = JobSpec {
+        kind: JobKind::Sample(Sampler::Ddim { steps: 1, eta: 0.0 }),
+        rows,
+        seed: 3,
+        start: None,
+    };
+    let mut job = Job::new(r.clone(), spec, m.schedule()).unwrap();
+    let x_t = job.state().to_vec();
+    diffusion::run_to_completion(&m, &mut [&mut job]).unwrap();
+    // One DDIM step from T−1 to the clean level returns the network's x0 exactly.
+    let x = candle_core::Tensor::from_vec(x_t, (rows, 50, 3), &Device::Cpu).unwrap();
+    let t = candle_core::Tensor::from_vec(vec![99f32; rows], rows, &Device::Cpu).unwrap();
+    let refs: Vec<&PreparedRig> = (0..rows).map(|_| r.as_ref()).collect();
+    let direct: Vec<f32> = m
+        .forward(&refs, &x, &t)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let d = max_abs_diff(job.output().unwrap(), &direct);
+    assert!(d < 1e-5, "sliced vs whole batch differ by {d}");
 }

@@ -8,6 +8,7 @@
 //!   vertex_count and clips are checked against the import and mismatches listed.
 
 use std::collections::HashMap;
+use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -136,7 +137,11 @@ fn summarize(rig: &Rig) -> Summary {
             "  ".repeat(depth[i]),
             j.node,
             j.name,
-            if j.is_node { "" } else { "  (unweighted: not a model node)" }
+            if j.is_node {
+                ""
+            } else {
+                "  (unweighted: not a model node)"
+            }
         ));
         stack.extend(children[i].iter().rev());
     }
@@ -147,10 +152,19 @@ fn summarize(rig: &Rig) -> Summary {
         model_nodes: rig.nodes.len(),
         roots: rig.joints.iter().filter(|j| j.parent.is_none()).count(),
         rigid_or_weighted: rig.joints.iter().filter(|j| j.is_node).map(label).collect(),
-        dropped_control_bones: rig.joints.iter().filter(|j| !j.is_node).map(label).collect(),
+        dropped_control_bones: rig
+            .joints
+            .iter()
+            .filter(|j| !j.is_node)
+            .map(label)
+            .collect(),
         vertices: rig.mesh.as_ref().map_or(0, |m| m.positions.len()),
         triangles: rig.mesh.as_ref().map_or(0, |m| m.triangles.len()),
-        clips: rig.clips.iter().map(|c| (c.name.clone(), c.frames.len())).collect(),
+        clips: rig
+            .clips
+            .iter()
+            .map(|c| (c.name.clone(), c.frames.len()))
+            .collect(),
         total_frames: rig.clips.iter().map(|c| c.frames.len()).sum(),
         rest_bbox_min: lo.to_array(),
         rest_bbox_max: hi.to_array(),
@@ -165,39 +179,55 @@ fn summarize(rig: &Rig) -> Summary {
     }
 }
 
-fn print_summary(s: &Summary) {
-    println!("rig {}", s.name);
-    println!(
+fn print_summary(out: &mut impl Write, s: &Summary) -> io::Result<()> {
+    writeln!(out, "rig {}", s.name)?;
+    writeln!(
+        out,
         "joints {} (roots {}), model nodes {}, dropped control bones {}",
         s.joints,
         s.roots,
         s.model_nodes,
         s.dropped_control_bones.len()
-    );
-    println!("hierarchy ([glTF node] name):");
+    )?;
+    writeln!(out, "hierarchy ([glTF node] name):")?;
     for l in &s.hierarchy {
-        println!("  {l}");
+        writeln!(out, "  {l}")?;
     }
     if !s.dropped_control_bones.is_empty() {
-        println!("dropped control bones: {}", s.dropped_control_bones.join(", "));
+        writeln!(
+            out,
+            "dropped control bones: {}",
+            s.dropped_control_bones.join(", ")
+        )?;
     }
-    println!("mesh: {} vertices, {} triangles", s.vertices, s.triangles);
-    println!("clips: {} ({} frames in all)", s.clips.len(), s.total_frames);
+    writeln!(
+        out,
+        "mesh: {} vertices, {} triangles",
+        s.vertices, s.triangles
+    )?;
+    writeln!(
+        out,
+        "clips: {} ({} frames in all)",
+        s.clips.len(),
+        s.total_frames
+    )?;
     for (name, frames) in &s.clips {
-        println!("  {name}: {frames} frames");
+        writeln!(out, "  {name}: {frames} frames")?;
     }
     let f = |v: [f32; 3]| format!("({:.3}, {:.3}, {:.3})", v[0], v[1], v[2]);
-    println!(
+    writeln!(
+        out,
         "rest bbox {} .. {}, height {:.3}: units {}",
         f(s.rest_bbox_min),
         f(s.rest_bbox_max),
         s.rest_height,
         s.units_guess
-    );
-    println!("warnings: {}", s.warnings.len());
+    )?;
+    writeln!(out, "warnings: {}", s.warnings.len())?;
     for (code, msg) in &s.warnings {
-        println!("  {code}: {msg}");
+        writeln!(out, "  {code}: {msg}")?;
     }
+    Ok(())
 }
 
 fn collect(paths: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
@@ -210,9 +240,9 @@ fn collect(paths: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
             entries.sort();
             let (dirs, files): (Vec<_>, Vec<_>) = entries.into_iter().partition(|e| e.is_dir());
             out.extend(files.into_iter().filter(|f| {
-                f.extension()
-                    .and_then(|e| e.to_str())
-                    .is_some_and(|e| e.eq_ignore_ascii_case("glb") || e.eq_ignore_ascii_case("gltf"))
+                f.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    e.eq_ignore_ascii_case("glb") || e.eq_ignore_ascii_case("gltf")
+                })
             }));
             out.extend(collect(&dirs)?);
         } else {
@@ -256,31 +286,39 @@ fn manifest_checks(rig: &Rig) -> [(&'static str, String); 4] {
             }
             w.iter().filter(|&&b| b).count()
         })
-        .map_or(String::new(), |n| n.to_string());
+        .map_or("0".to_string(), |n| n.to_string());
     [
         ("joints", rig.joints.len().to_string()),
         ("weighted_joints", weighted),
         (
             "vertex_count",
-            rig.mesh.as_ref().map_or(0, |m| m.positions.len()).to_string(),
+            rig.mesh
+                .as_ref()
+                .map_or(0, |m| m.positions.len())
+                .to_string(),
         ),
         ("clips", rig.clips.len().to_string()),
     ]
 }
 
-fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) -> ExitCode {
+fn inspect_all(
+    out: &mut impl Write,
+    paths: &[PathBuf],
+    args: &ImportArgs,
+    manifest: Option<&Path>,
+) -> io::Result<ExitCode> {
     let files = match collect(paths) {
         Ok(f) => f,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::FAILURE;
+            return Ok(ExitCode::FAILURE);
         }
     };
     let manifest = match manifest.map(read_manifest).transpose() {
         Ok(m) => m,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::FAILURE;
+            return Ok(ExitCode::FAILURE);
         }
     };
     let opts = args.options();
@@ -293,7 +331,7 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
         let bytes = match std::fs::read(f) {
             Ok(b) => b,
             Err(e) => {
-                println!("FAIL  {}: cannot read: {e}", f.display());
+                writeln!(out, "FAIL  {}: cannot read: {e}", f.display())?;
                 failed.push((f.display().to_string(), e.to_string()));
                 continue;
             }
@@ -313,7 +351,8 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
                     warned += 1;
                     "WARN"
                 };
-                println!(
+                writeln!(
+                    out,
                     "{status}  {}: joints {} nodes {} verts {} clips {} frames {} height {:.2}{}",
                     f.display(),
                     s.joints,
@@ -322,40 +361,45 @@ fn inspect_all(paths: &[PathBuf], args: &ImportArgs, manifest: Option<&Path>) ->
                     s.clips.len(),
                     s.total_frames,
                     s.rest_height,
-                    if codes.is_empty() { String::new() } else { format!(" [{}]", codes.join(",")) }
-                );
+                    if codes.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" [{}]", codes.join(","))
+                    }
+                )?;
                 if let Some(m) = &manifest {
                     check_row(f, m, &rig, &mut mismatches);
                 }
             }
             Err(e) => {
-                println!("FAIL  {}: {e}", f.display());
+                writeln!(out, "FAIL  {}: {e}", f.display())?;
                 failed.push((f.display().to_string(), e.to_string()));
             }
         }
     }
-    println!();
-    println!(
+    writeln!(out)?;
+    writeln!(
+        out,
         "{} files in {:.2} s: {clean} clean, {warned} with warnings, {} failed",
         files.len(),
         t0.elapsed().as_secs_f64(),
         failed.len()
-    );
+    )?;
     let mut codes: Vec<_> = warning_codes.into_iter().collect();
     codes.sort();
     for (c, n) in codes {
-        println!("  warning {c}: {n} files");
+        writeln!(out, "  warning {c}: {n} files")?;
     }
     for (f, e) in &failed {
-        println!("  failed {f}: {e}");
+        writeln!(out, "  failed {f}: {e}")?;
     }
     if manifest.is_some() {
-        println!("manifest mismatches: {}", mismatches.len());
+        writeln!(out, "manifest mismatches: {}", mismatches.len())?;
         for m in &mismatches {
-            println!("  {m}");
+            writeln!(out, "  {m}")?;
         }
     }
-    ExitCode::SUCCESS
+    Ok(ExitCode::SUCCESS)
 }
 
 fn check_row(
@@ -386,64 +430,96 @@ fn check_row(
         .warnings
         .iter()
         .find(|w| w.code == "rest_ne_bind")
-        .and_then(|w| w.message.split("up to ").nth(1))
+        .and_then(|w| w.message.split("spread over ").nth(1))
         .and_then(|s| s.split('°').next())
         .map(str::to_string);
-    if quirk.is_some() != ours.is_some() {
-        out.push(format!(
-            "{}: rest_ne_bind manifest {quirk:?} import {ours:?}",
-            file.display()
-        ));
-    } else if let (Some(q), Some(o)) = (&quirk, &ours) {
-        let qd: f32 = q.trim_end_matches("deg").parse().unwrap_or(f32::NAN);
-        let od: f32 = o.parse().unwrap_or(f32::NAN);
-        if (qd - od).abs().is_nan() || (qd - od).abs() > 1.0 {
+    // rest_height: the mesh's y extent after skinning at the nodes' default transforms. It
+    // should match our rest mesh wherever the defaults are the bind pose.
+    if let (Some(m), Some(h)) = (
+        &rig.mesh,
+        row.get("rest_height").and_then(|h| h.parse::<f32>().ok()),
+    ) {
+        let (lo, hi) = bbox(m.positions.iter().copied());
+        let ours = hi.y - lo.y;
+        if (ours - h).abs() > 0.02 * h.max(1e-6) {
+            let posed = rig.warnings.iter().any(|w| w.code == "rest_ne_bind");
             out.push(format!(
-                "{}: rest_ne_bind manifest {q} import {o}°",
-                file.display()
+                "{}: rest_height manifest {h:.3} import {ours:.3}{}",
+                file.display(),
+                if posed {
+                    " (rest_ne_bind: the defaults are posed)"
+                } else {
+                    ""
+                }
             ));
         }
+    }
+    // The MANIFEST tags rest_ne_bind from about 1°; no tag and no warning both read as 0°.
+    let deg = |v: &Option<String>| {
+        v.as_deref()
+            .map_or(Some(0.0), |x| x.trim_end_matches("deg").parse::<f32>().ok())
+    };
+    match (deg(&quirk), deg(&ours)) {
+        (Some(q), Some(o)) if (q - o).abs() <= 1.5 => {}
+        _ => out.push(format!(
+            "{}: rest_ne_bind spread manifest {} import {}",
+            file.display(),
+            quirk.as_deref().unwrap_or("none"),
+            ours.map_or("none".to_string(), |o| format!("{o}deg"))
+        )),
     }
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match cli.cmd {
-        Cmd::Inspect { file, import, json } => {
-            let bytes = match std::fs::read(&file) {
-                Ok(b) => b,
-                Err(e) => {
-                    eprintln!("error: {}: {e}", file.display());
-                    return ExitCode::FAILURE;
-                }
-            };
-            let name = file.file_stem().and_then(|s| s.to_str()).unwrap_or("rig");
-            match import_rig(&bytes, name, &import.options()) {
-                Ok(rig) => {
-                    let s = summarize(&rig);
-                    if json {
-                        match serde_json::to_string_pretty(&s) {
-                            Ok(j) => println!("{j}"),
-                            Err(e) => {
-                                eprintln!("error: {e}");
-                                return ExitCode::FAILURE;
-                            }
-                        }
-                    } else {
-                        print_summary(&s);
-                    }
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("error: {}: {e}", file.display());
-                    ExitCode::FAILURE
-                }
-            }
-        }
+    let mut out = io::stdout().lock();
+    let result = match cli.cmd {
+        Cmd::Inspect { file, import, json } => inspect(&mut out, &file, &import, json),
         Cmd::InspectAll {
             paths,
             import,
             manifest,
-        } => inspect_all(&paths, &import, manifest.as_deref()),
+        } => inspect_all(&mut out, &paths, &import, manifest.as_deref()),
+    };
+    match result {
+        Ok(code) => code,
+        // A closed pipe (`| head`) is not an error of ours.
+        Err(e) if e.kind() == io::ErrorKind::BrokenPipe => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn inspect(
+    out: &mut impl Write,
+    file: &Path,
+    import: &ImportArgs,
+    json: bool,
+) -> io::Result<ExitCode> {
+    let bytes = match std::fs::read(file) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: {}: {e}", file.display());
+            return Ok(ExitCode::FAILURE);
+        }
+    };
+    let name = file.file_stem().and_then(|s| s.to_str()).unwrap_or("rig");
+    match import_rig(&bytes, name, &import.options()) {
+        Ok(rig) => {
+            let s = summarize(&rig);
+            if json {
+                serde_json::to_writer_pretty(&mut *out, &s)?;
+                writeln!(out)?;
+            } else {
+                print_summary(out, &s)?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", file.display());
+            Ok(ExitCode::FAILURE)
+        }
     }
 }

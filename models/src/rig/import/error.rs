@@ -117,7 +117,9 @@ pub enum ImportError {
     },
 
     /// More vertices than the limit.
-    #[error("the rig's meshes have at least {count} vertices (reached at {at}); the limit is {max}")]
+    #[error(
+        "the rig's meshes have at least {count} vertices (reached at {at}); the limit is {max}"
+    )]
     TooManyVertices {
         /// Vertices counted so far.
         count: usize,
@@ -128,7 +130,9 @@ pub enum ImportError {
     },
 
     /// More triangle corners (vertex indices) than the limit.
-    #[error("the rig's meshes have at least {count} vertex indices (reached at {at}); the limit is {max}")]
+    #[error(
+        "the rig's meshes have at least {count} vertex indices (reached at {at}); the limit is {max}"
+    )]
     TooManyIndices {
         /// Indices counted so far.
         count: usize,
@@ -235,4 +239,20 @@ pub enum ImportError {
         /// What is wrong with it.
         reason: String,
     },
+}
+
+/// `items[index]`, or [`ImportError::BadReference`] naming the referrer (`what`, built only on
+/// failure) and the kind of object referred to.
+pub(crate) fn lookup<'a, T>(
+    items: &'a [T],
+    index: usize,
+    kind: &'static str,
+    what: impl FnOnce() -> String,
+) -> Result<&'a T, ImportError> {
+    items.get(index).ok_or_else(|| ImportError::BadReference {
+        what: what(),
+        kind,
+        index,
+        len: items.len(),
+    })
 }

@@ -6,11 +6,14 @@
 //! What it builds (DESIGN.md §2 is the contract):
 //! - **Skeleton** from one skin (the one covering the most vertices, or
 //!   [`ImportOptions::skin`]): joints keep their glTF node index and name, parents are the
-//!   nearest joint ancestors, and the non-joint nodes in between become [`Joint::pre`].
+//!   nearest joint ancestors, and the non-joint nodes in between become [`crate::rig::Joint::pre`].
 //!   `skin.skeleton` is not used (13 shared files set it wrongly).
 //! - **Rest pose** from the inverse bind matrices, in the scene frame:
-//!   rest_world = world(skinned mesh node) · IBM⁻¹. A `rest_ne_bind` warning reports how far
-//!   the nodes' default transforms are from it.
+//!   rest_world = C · IBM⁻¹ with C = world(skinned mesh node) (DESIGN.md §2), unless that frame
+//!   fits at most half of the joints' default transforms and a joint's own bind frame fits more
+//!   than half (KayKit's scene-relative IBMs; `bind_frame_from_joints` warning; see
+//!   `skeleton::choose_bind_frame`). A `rest_ne_bind` warning reports how far the nodes'
+//!   default transforms are from the rest pose.
 //! - **Mesh**: every primitive of every mesh node bound to the chosen skin or to another skin
 //!   whose joints are all joints of it (modular characters bind each part with its own skin
 //!   over one joint set), plus rigid mesh nodes under a joint, weight 1 on that joint.
@@ -26,10 +29,12 @@
 //! is refused with [`ImportError::Draco`], which names the extension, the mesh and the
 //! primitive; with [`ImportOptions::skeleton_only_if_mesh_undecodable`] it imports instead as a
 //! skeleton-only rig (skeleton, rest pose and clips are not compressed), with a
-//! `mesh_undecodable` warning. Why: the only pure-Rust decoder is an alpha release that would
-//! bring in an unvetted bitstream parser (and a kd-tree crate) for 12 of the shared files; the
-//! clips of those files stay usable as training data through the skeleton-only path, and a rig
-//! uploaded for serving needs its real mesh, so it gets a clear refusal instead.
+//! `mesh_undecodable` warning. Why: the only pure-Rust decoder (`draco-oxide-decoder`) is an
+//! alpha release whose bitstream parser uses `unsafe` internally, and this importer parses
+//! untrusted uploads for a network service, where a memory-safety bug cannot be caught; it
+//! would serve 12 of the 177 shared files. Their clips stay usable as training data through the
+//! skeleton-only path (skins, IBMs and animations are not compressed), and a rig uploaded for
+//! serving needs its real mesh, so it gets a clear refusal instead.
 
 mod accessor;
 mod animation;
@@ -109,9 +114,11 @@ pub fn import_rig(bytes: &[u8], name: &str, opts: &ImportOptions) -> Result<Rig,
         });
     }
     let skin = choose_skin(&doc, &scene, opts.skin)?;
-    let bind_frame = bind_frame(&doc, &scene, skin)?;
+    let (bind_frame, frame_warning) =
+        skeleton::choose_bind_frame(&doc, &scene, skin, bind_frame(&doc, &scene, skin)?)?;
     let skel = skeleton::build(&doc, &scene, skin, bind_frame)?;
     let mut warnings = Warnings::default();
+    warnings.0.extend(frame_warning);
     let limits = mesh::Limits {
         max_vertices: opts.max_vertices,
         max_indices: opts.max_vertices.saturating_mul(INDICES_PER_VERTEX),
@@ -225,24 +232,12 @@ fn skinned_vertices(doc: &Document) -> Result<Vec<(usize, usize, usize)>, Import
         let (Some(mesh), Some(skin)) = (n.mesh, n.skin) else {
             continue;
         };
-        if skin >= doc.root.skins.len() {
-            return Err(ImportError::BadReference {
-                what: format!("node {node} skin"),
-                kind: "skin",
-                index: skin,
-                len: doc.root.skins.len(),
-            });
-        }
-        let m = doc
-            .root
-            .meshes
-            .get(mesh)
-            .ok_or_else(|| ImportError::BadReference {
-                what: format!("node {node} mesh"),
-                kind: "mesh",
-                index: mesh,
-                len: doc.root.meshes.len(),
-            })?;
+        error::lookup(&doc.root.skins, skin, "skin", || {
+            format!("node {node} skin")
+        })?;
+        let m = error::lookup(&doc.root.meshes, mesh, "mesh", || {
+            format!("node {node} mesh")
+        })?;
         let mut verts = 0usize;
         for (p, prim) in m.primitives.iter().enumerate() {
             if let (Some(&pos), true) = (
@@ -298,9 +293,9 @@ fn choose_skin(
     Ok(best)
 }
 
-/// The frame the skin's inverse bind matrices are relative to, expressed in the scene: the
-/// world matrix of the skin's largest skinned mesh node (DESIGN.md §2). A skin without a mesh
-/// node falls back to the world matrix of its first root joint's parent (the armature).
+/// DESIGN.md §2's frame for the skin's inverse bind matrices: the world matrix of the skin's
+/// largest skinned mesh node; for a skin without a mesh node, the world matrix of its first
+/// root joint's parent (the armature). [`skeleton::choose_bind_frame`] checks it.
 fn bind_frame(doc: &Document, scene: &Scene, skin: usize) -> Result<Mat4, ImportError> {
     let mesh_node = skinned_vertices(doc)?
         .into_iter()
@@ -315,11 +310,10 @@ fn bind_frame(doc: &Document, scene: &Scene, skin: usize) -> Result<Mat4, Import
     for &j in joints {
         is_joint[j] = true;
     }
-    let root = joints.iter().copied().find(|&j| {
-        scene
-            .nearest_ancestor(j, |a| is_joint[a])
-            .is_none()
-    });
+    let root = joints
+        .iter()
+        .copied()
+        .find(|&j| scene.nearest_ancestor(j, |a| is_joint[a]).is_none());
     Ok(root
         .and_then(|r| scene.parent[r])
         .map_or(Mat4::IDENTITY, |p| scene.world[p]))
