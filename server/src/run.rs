@@ -9,8 +9,8 @@ use std::time::Duration;
 use models::pose_space::{ModelError, PoseSpace};
 use tokio::sync::{Semaphore, oneshot};
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic_health::ServingStatus;
 
@@ -231,8 +231,7 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
 
     let mut builder = Server::builder()
         // The transport's own timer is a backstop; handlers answer DEADLINE_EXCEEDED first.
-        .timeout(config.max_deadline + Duration::from_secs(1))
-        .tcp_nodelay(true);
+        .timeout(config.max_deadline + Duration::from_secs(1));
     if let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) {
         let read = |p: &std::path::Path| {
             std::fs::read(p).map_err(|source| RunError::Io {
@@ -266,7 +265,10 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
                 let _ = drained_tx.send(());
             }
         };
-        let serving = router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+        // Our own listener (bound before warmup), so set TCP_NODELAY here: without it small
+        // responses wait on delayed ACKs (~40 ms per call).
+        let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        let serving = router.serve_with_incoming_shutdown(incoming, signal);
         tokio::pin!(serving);
         let result = tokio::select! {
             r = &mut serving => r,
