@@ -290,38 +290,21 @@ fn import_checked(
 /// Limits every rig must meet, whatever its source.
 pub fn check_rig(field: &str, rig: &Rig, limits: &Limits) -> Result<(), RequestError> {
     validate_rig(rig).map_err(|e| RequestError::invalid(field, e.to_string()))?;
-    if rig.joints.len() > limits.max_joints {
-        return Err(RequestError::invalid(
-            field,
-            format!(
-                "{} skin joints is over the limit of {}",
-                rig.joints.len(),
-                limits.max_joints
-            ),
-        ));
-    }
     if rig.nodes.is_empty() {
         return Err(RequestError::invalid(field, "the rig has no model nodes"));
     }
-    if rig.nodes.len() > limits.max_nodes {
-        return Err(RequestError::invalid(
-            field,
-            format!(
-                "{} model nodes is over the limit of {}",
-                rig.nodes.len(),
-                limits.max_nodes
-            ),
-        ));
-    }
     let vertices = rig.mesh.as_ref().map_or(0, |m| m.positions.len());
-    if vertices > limits.max_vertices {
-        return Err(RequestError::invalid(
-            field,
-            format!(
-                "{vertices} vertices is over the limit of {}",
-                limits.max_vertices
-            ),
-        ));
+    for (what, n, max) in [
+        ("skin joints", rig.joints.len(), limits.max_joints),
+        ("model nodes", rig.nodes.len(), limits.max_nodes),
+        ("vertices", vertices, limits.max_vertices),
+    ] {
+        if n > max {
+            return Err(RequestError::invalid(
+                field,
+                format!("{n} {what} is over the limit of {max}"),
+            ));
+        }
     }
     Ok(())
 }
