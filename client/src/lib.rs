@@ -41,12 +41,26 @@ pub enum ClientError {
         /// The transport error.
         source: tonic::transport::Error,
     },
-    /// The server answered with an error status.
+    /// The server answered with an error status (or the call's own deadline passed).
     #[error("{}: {}", server::edge::code_name(.0.code()), .0.message())]
-    Status(#[from] Status),
+    Status(Status),
     /// A call needs something the client does not have.
     #[error("{0}")]
     Usage(String),
+}
+
+impl From<Status> for ClientError {
+    fn from(s: Status) -> ClientError {
+        // tonic's client transport enforces grpc-timeout itself and reports its own expiry as
+        // CANCELLED "Timeout expired"; gRPC semantics (and the server) call it
+        // DEADLINE_EXCEEDED.
+        if s.code() == tonic::Code::Cancelled && s.message() == "Timeout expired" {
+            return ClientError::Status(Status::deadline_exceeded(
+                "deadline exceeded (the call's own timeout expired before the answer came)",
+            ));
+        }
+        ClientError::Status(s)
+    }
 }
 
 impl ClientError {

@@ -95,6 +95,12 @@ pub struct Config {
     #[arg(long, env = "VIPS_MAX_VERTICES", default_value_t = 500_000)]
     pub max_vertices: usize,
 
+    /// Poses per Sample / ProjectEdit request (capped by the model's own limit). One request's
+    /// rows run as one job, so this bounds how long a single call can hold the model; larger
+    /// counts go through SampleStream.
+    #[arg(long, env = "VIPS_MAX_COUNT", default_value_t = 256)]
+    pub max_count: usize,
+
     /// Poses per SampleStream request.
     #[arg(long, env = "VIPS_MAX_STREAM_COUNT", default_value_t = 100_000)]
     pub max_stream_count: usize,

@@ -77,8 +77,8 @@ impl Limits {
     /// Combines the server's configured limits with the model's.
     pub fn new(config: &Config, model: &ModelLimits) -> Limits {
         Limits {
-            max_count: model.max_count,
-            max_stream_count: config.max_stream_count.max(model.max_count),
+            max_count: config.max_count.clamp(1, model.max_count),
+            max_stream_count: config.max_stream_count.max(config.max_count),
             max_steps: model.max_steps,
             max_nodes: model.max_nodes,
             max_joints: config.max_joints,
