@@ -13,6 +13,8 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 target="${CARGO_TARGET_DIR:-$root/target}"
 bin_dir="${1:-$target/debug}"
+# Absolute, since pytest runs from this folder.
+bin_dir="$(cd "$bin_dir" && pwd)"
 venv="${VIPS_PY_VENV:-$target/py-venv}"
 gen="$target/py-gen"
 
