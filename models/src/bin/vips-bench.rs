@@ -17,8 +17,12 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use clap::Parser;
+use glam::Vec3;
+use models::data::builder::NormalisedRig;
 use models::diffusion::{self, Sampler};
+use models::features::node_features;
 use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition, weights};
+use models::rig::{Rig, procedural};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -62,6 +66,10 @@ struct Args {
     /// Skip the throughput table (quick latency check).
     #[arg(long)]
     latency_only: bool,
+    /// Only time feature extraction (normalisation, mesh and skeleton features) on the
+    /// 50-joint procedural centipede with its mesh densified to this many vertices.
+    #[arg(long)]
+    features_only: Option<usize>,
 }
 
 struct Stats {
@@ -171,10 +179,65 @@ fn gemm_rate(m: usize, k: usize, n: usize, repeats: usize) -> Result<Rate> {
     })
 }
 
+/// The 50-joint procedural centipede with every vertex copied (slightly jittered, same
+/// influences) until the mesh has at least `vertices` vertices.
+fn dense_centipede(vertices: usize) -> Rig {
+    let mut rig = procedural::centipede(9, 1).rig;
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    if let Some(mesh) = rig.mesh.as_mut() {
+        let base = mesh.clone();
+        let n0 = base.positions.len();
+        while mesh.positions.len() < vertices {
+            let shift = mesh.positions.len() as u32;
+            for v in 0..n0 {
+                let jitter =
+                    Vec3::from_array(std::array::from_fn(|_| rng.random_range(-1e-3..1e-3)));
+                mesh.positions.push(base.positions[v] + jitter);
+                mesh.normals.push(base.normals[v]);
+                for (j, w) in base.influences.of(v) {
+                    mesh.influences.joints.push(j as u16);
+                    mesh.influences.weights.push(w);
+                }
+                let end = mesh.influences.joints.len() as u32;
+                mesh.influences.offsets.push(end);
+            }
+            mesh.triangles
+                .extend(base.triangles.iter().map(|t| t.map(|i| i + shift)));
+        }
+    }
+    rig
+}
+
+/// Times feature extraction for one rig: normalisation + mesh features + skeleton features
+/// (what the facade computes once per rig before any denoising).
+fn bench_features(vertices: usize, repeats: usize) -> Result<()> {
+    let rig = dense_centipede(vertices);
+    let v = rig.mesh.as_ref().map_or(0, |m| m.positions.len());
+    let s = time(repeats, || {
+        let norm = NormalisedRig::new(&rig);
+        let rest: Vec<Vec3> = norm.rest.clone();
+        let f = node_features(&rest, &rig.node_parents, norm.mesh.as_deref());
+        std::hint::black_box(f);
+        Ok(())
+    })?;
+    println!(
+        "feature extraction, {} nodes, {v} vertices: median {:.2} ms (min {:.2}, max {:.2}; CPU {:.2} ms) over {repeats} runs",
+        rig.nodes.len(),
+        s.median * 1e3,
+        s.min * 1e3,
+        s.max * 1e3,
+        s.cpu * 1e3
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let args = Args::parse();
     if args.threads == 0 {
         bail!("--threads must be ≥ 1");
+    }
+    if let Some(v) = args.features_only {
+        return bench_features(v, args.repeats);
     }
     // SAFETY: set before any other thread exists (candle's pools start lazily on first use).
     unsafe {

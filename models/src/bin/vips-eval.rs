@@ -61,6 +61,13 @@ struct Args {
     /// Threads for the tensor kernels.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Which split to score: `dev` (held-out families, the real evaluation) or `train` (an
+    /// in-distribution check that separates under-fitting from poor generalisation).
+    #[arg(long, default_value = "dev")]
+    split: String,
+    /// Score at most this many rigs of the split (every `n/limit`-th, so families spread).
+    #[arg(long)]
+    limit: Option<usize>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -81,10 +88,19 @@ fn main() -> anyhow::Result<()> {
         },
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
+    let split = match args.split.as_str() {
+        "dev" => Split::Dev,
+        "train" => Split::Train,
+        other => anyhow::bail!("--split: {other:?} is not dev or train"),
+    };
+    let pool: Vec<_> = ds.split(split).collect();
+    let stride = args
+        .limit
+        .map_or(1, |l| pool.len().div_ceil(l.max(1)).max(1));
     let mut rows = Vec::new();
     let mut edit_lines = Vec::new();
     let started = std::time::Instant::now();
-    for (ri, rec) in ds.split(Split::Dev).enumerate() {
+    for (ri, rec) in pool.into_iter().step_by(stride).enumerate() {
         let bytes = std::fs::read(args.rigs.join(&rec.path))?;
         let opts = ImportOptions {
             skeleton_only_if_mesh_undecodable: true,
@@ -242,7 +258,13 @@ fn main() -> anyhow::Result<()> {
         );
     }
     let mut md = String::new();
-    writeln!(md, "# vips evaluation on the held-out dev families\n")?;
+    match split {
+        Split::Dev => writeln!(md, "# vips evaluation on the held-out dev families\n")?,
+        Split::Train => writeln!(
+            md,
+            "# vips in-distribution check on training rigs (not an evaluation)\n"
+        )?,
+    }
     writeln!(
         md,
         "Command: `vips-eval {}`\n",

@@ -56,6 +56,9 @@ struct Args {
     /// Feed-forward width.
     #[arg(long, default_value_t = 256)]
     ffn: usize,
+    /// Weight of the bone-length term (0 = plain x0 loss).
+    #[arg(long, default_value_t = 5.0)]
+    bone_weight: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -117,6 +120,7 @@ fn main() -> anyhow::Result<()> {
     cfg.optim.total = args.steps;
     cfg.optim.warmup = args.warmup;
     cfg.optim.lr = args.lr;
+    cfg.bone_weight = args.bone_weight;
     let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
     trainer.run(args.budget_min * 60.0)?;
     let notes = format!(

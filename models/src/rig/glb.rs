@@ -58,58 +58,100 @@ pub fn is_glb(bytes: &[u8]) -> bool {
     read_u32(bytes, 0) == Ok(MAGIC)
 }
 
-/// Splits a GLB into its JSON document and BIN chunk. Chunks after the BIN chunk are ignored,
-/// as the format asks.
-pub fn read_glb(bytes: &[u8]) -> Result<GlbParts, GlbError> {
-    if read_u32(bytes, 0)? != MAGIC {
-        return Err(GlbError::Malformed("missing glTF magic".into()));
+/// The raw chunks of a GLB, borrowed from its bytes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GlbChunks<'a> {
+    /// The JSON chunk.
+    pub json: &'a [u8],
+    /// The BIN chunk (the second chunk, when it is of type BIN).
+    pub bin: Option<&'a [u8]>,
+}
+
+/// Splits a GLB into its JSON chunk and optional BIN chunk, checking every length; errors
+/// say which chunk or header field is wrong. The one GLB reader: the importer and
+/// [`read_glb`] both use it.
+pub fn split_glb(bytes: &[u8]) -> Result<GlbChunks<'_>, GlbError> {
+    let glb = GlbError::Malformed;
+    if !is_glb(bytes) {
+        return Err(glb("missing glTF magic".into()));
     }
-    let version = read_u32(bytes, 4)?;
-    if version != 2 {
-        return Err(GlbError::Malformed(format!(
-            "version {version}, expected 2"
-        )));
-    }
-    let total = read_u32(bytes, 8)? as usize;
-    if total > bytes.len() || total < 20 {
-        return Err(GlbError::Malformed(format!(
-            "header length {total} but {} bytes given",
+    if bytes.len() < 12 {
+        return Err(glb(format!(
+            "truncated: {} bytes, the header alone needs 12",
             bytes.len()
         )));
     }
-    let bytes = &bytes[..total];
-    let mut at = 12;
+    let version = read_u32(bytes, 4).unwrap_or(0);
+    if version != 2 {
+        return Err(glb(format!(
+            "version {version}, only version 2 is supported"
+        )));
+    }
+    let declared = read_u32(bytes, 8).unwrap_or(0) as usize;
+    if declared > bytes.len() {
+        return Err(glb(format!(
+            "truncated: the header declares {declared} bytes but only {} are present",
+            bytes.len()
+        )));
+    }
+    if declared < 20 {
+        return Err(glb(format!(
+            "the header declares a total length of {declared} bytes, too short for a JSON chunk"
+        )));
+    }
+    let data = &bytes[..declared];
+    let mut at = 12usize;
     let mut json = None;
     let mut bin = None;
-    while at < total {
-        let len = read_u32(bytes, at)? as usize;
-        let kind = read_u32(bytes, at + 4)?;
+    let mut chunk = 0usize;
+    while at < data.len() {
+        let (Ok(len), Ok(kind)) = (read_u32(data, at), read_u32(data, at + 4)) else {
+            return Err(glb(format!(
+                "chunk {chunk} header at byte {at} is cut off by the end of the file"
+            )));
+        };
         let start = at + 8;
         let end = start
-            .checked_add(len)
-            .filter(|&e| e <= total)
-            .ok_or_else(|| GlbError::Malformed(format!("chunk at byte {at} overruns the file")))?;
-        let data = &bytes[start..end];
-        match (kind, json.is_none()) {
-            (CHUNK_JSON, true) => {
-                let v: Value =
-                    serde_json::from_slice(data).map_err(|e| GlbError::Json(e.to_string()))?;
-                if !v.is_object() {
-                    return Err(GlbError::Json("top level is not an object".into()));
-                }
-                json = Some(v);
+            .checked_add(len as usize)
+            .filter(|&e| e <= data.len())
+            .ok_or_else(|| {
+                glb(format!(
+                    "chunk {chunk} declares {len} bytes at byte {start}, past the end of the file ({} bytes)",
+                    data.len()
+                ))
+            })?;
+        let body = &data[start..end];
+        match (chunk, kind) {
+            (0, CHUNK_JSON) => json = Some(body),
+            (0, other) => {
+                return Err(glb(format!(
+                    "the first chunk must be JSON, found type 0x{other:08X}"
+                )));
             }
-            (_, true) => return Err(GlbError::Malformed("first chunk is not JSON".into())),
-            (CHUNK_BIN, false) if bin.is_none() => {
-                bin = Some(data.to_vec());
-                break;
-            }
+            (1, CHUNK_BIN) => bin = Some(body),
+            // Later chunks of unknown type are to be ignored (spec §4.4.3.1).
             _ => {}
         }
-        at = end;
+        // Chunks are 4-byte aligned; tolerate writers that forgot the final padding.
+        at = end.saturating_add(3) & !3;
+        chunk += 1;
     }
-    let json = json.ok_or_else(|| GlbError::Malformed("no JSON chunk".into()))?;
-    Ok(GlbParts { json, bin })
+    let json = json.ok_or_else(|| glb("no JSON chunk".to_string()))?;
+    Ok(GlbChunks { json, bin })
+}
+
+/// Splits a GLB into its JSON document and BIN chunk ([`split_glb`], then the JSON parsed).
+pub fn read_glb(bytes: &[u8]) -> Result<GlbParts, GlbError> {
+    let chunks = split_glb(bytes)?;
+    let json: Value =
+        serde_json::from_slice(chunks.json).map_err(|e| GlbError::Json(e.to_string()))?;
+    if !json.is_object() {
+        return Err(GlbError::Json("top level is not an object".into()));
+    }
+    Ok(GlbParts {
+        json,
+        bin: chunks.bin.map(<[u8]>::to_vec),
+    })
 }
 
 fn pad_to_4(buf: &mut Vec<u8>, fill: u8) {

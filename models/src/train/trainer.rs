@@ -72,6 +72,10 @@ pub struct TrainConfig {
     pub eval_every: u64,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
+    /// Weight of the bone-length term beside the x0 loss (0 turns it off; checkpoints from
+    /// before the term existed load as 0).
+    #[serde(default)]
+    pub bone_weight: f32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -98,6 +102,7 @@ impl Default for TrainConfig {
             log_every: 50,
             eval_every: 1000,
             checkpoint_every: 500,
+            bone_weight: 5.0,
             augment: AugmentOptions::default(),
         }
     }
@@ -136,6 +141,86 @@ struct Batch {
     mask: Tensor,
     t: Tensor,
     noise: Tensor,
+    bones: Bones,
+}
+
+/// Every usable bone of a batch, indexing the flattened `(row · jmax + node)` positions; the
+/// constants of the bone-length term.
+struct Bones {
+    /// Rest positions of every padded slot (zeros in padding), `(b·jmax, 3)`.
+    rest: Tensor,
+    /// Flattened index of each bone's child node.
+    child: Tensor,
+    /// Flattened index of each bone's parent node.
+    parent: Tensor,
+    /// Ground-truth bone length.
+    target: Tensor,
+    /// Per bone: `ᾱ_t of its row / max(rest length, BONE_FLOOR)² / bone count`, so the term is
+    /// a mean squared *relative* error that fades out at high noise, where x̂0 is a posterior
+    /// mean whose bones are legitimately short.
+    scale: Tensor,
+}
+
+/// Rest bones shorter than this (normalised units) are left out of the bone-length term, and
+/// the relative error of longer ones divides by at least this: tiny bones would otherwise
+/// dominate with unstable ratios.
+const BONE_FLOOR: f32 = 0.01;
+
+impl Bones {
+    /// The bone-length constants of a batch: `rows` are (condition, x0 in σ_P units),
+    /// `alpha_bars` the ᾱ_t of each row, `jmax` the padded node count.
+    fn new(
+        rows: &[(RigCondition, Vec<Vec3>)],
+        alpha_bars: &[f32],
+        jmax: usize,
+        sigma_p: f32,
+        device: &Device,
+    ) -> Result<Bones, TrainError> {
+        let mut rest = vec![0f32; rows.len() * jmax * 3];
+        let (mut child, mut parent, mut target, mut scale) = (vec![], vec![], vec![], vec![]);
+        for (i, ((cond, x0), &a)) in rows.iter().zip(alpha_bars).enumerate() {
+            let pos = |j: usize| Vec3::from_array(cond.rest()[j]) + x0[j] * sigma_p;
+            for (j, r) in cond.rest().iter().enumerate() {
+                rest[(i * jmax + j) * 3..(i * jmax + j) * 3 + 3].copy_from_slice(r);
+                let Some(p) = cond.parents()[j] else { continue };
+                let rest_len = (Vec3::from_array(*r) - Vec3::from_array(cond.rest()[p])).length();
+                if rest_len < BONE_FLOOR {
+                    continue;
+                }
+                child.push((i * jmax + j) as u32);
+                parent.push((i * jmax + p) as u32);
+                target.push((pos(j) - pos(p)).length());
+                scale.push(a / rest_len.powi(2));
+            }
+        }
+        let n = child.len().max(1) as f32;
+        for s in &mut scale {
+            *s /= n;
+        }
+        let k = child.len();
+        Ok(Bones {
+            rest: Tensor::from_vec(rest, (rows.len() * jmax, 3), device)?,
+            child: Tensor::from_vec(child, k, device)?,
+            parent: Tensor::from_vec(parent, k, device)?,
+            target: Tensor::from_vec(target, k, device)?,
+            scale: Tensor::from_vec(scale, k, device)?,
+        })
+    }
+
+    /// The bone-length term: `Σ scale · (|b̂| − |b|)²` over the bones, with b̂ taken from the
+    /// predicted x̂0 `(b, jmax, 3)` (differentiable: gathers, a sum of squares and a sqrt).
+    fn loss(&self, pred: &Tensor, sigma_p: f32) -> Result<Tensor, TrainError> {
+        if self.child.dim(0)? == 0 {
+            return Ok(Tensor::zeros((), DType::F32, pred.device())?);
+        }
+        let (b, jmax, _) = pred.dims3()?;
+        let pos = (pred.reshape((b * jmax, 3))? * f64::from(sigma_p))?.add(&self.rest)?;
+        let vec = (pos.index_select(&self.child, 0)? - pos.index_select(&self.parent, 0)?)?;
+        // The epsilon keeps the sqrt's gradient finite at zero length.
+        let len = (vec.sqr()?.sum(1)? + 1e-10)?.sqrt()?;
+        let err = (len - &self.target)?.sqr()?;
+        Ok((err * &self.scale)?.sum_all()?)
+    }
 }
 
 /// Persistent trainer state beside the checkpoint tensors.
@@ -306,6 +391,17 @@ impl Trainer {
                 }
             }
         }
+        let alpha_bars = t
+            .iter()
+            .map(|&t| {
+                self.model
+                    .schedule()
+                    .alpha_bar(Some(t as usize))
+                    .map(|a| a as f32)
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| TrainError::Data(e.to_string()))?;
+        let bones = Bones::new(&rows, &alpha_bars, jmax, self.meta.sigma_p, &self.device)?;
         let shape = (b, jmax, 3);
         Ok(Batch {
             conds: rows.into_iter().map(|r| r.0).collect(),
@@ -313,6 +409,7 @@ impl Trainer {
             mask: Tensor::from_vec(mask, shape, &self.device)?,
             noise: Tensor::from_vec(noise, shape, &self.device)?,
             t: Tensor::from_vec(t, b, &self.device)?,
+            bones,
         })
     }
 
@@ -342,11 +439,16 @@ impl Trainer {
         let col = |v: Vec<f32>| Tensor::from_vec(v, (ts.len(), 1, 1), &self.device);
         let x_t = (batch.x0.broadcast_mul(&col(sa)?)? + batch.noise.broadcast_mul(&col(sb)?)?)?;
         let pred = self.model.forward(&refs, &x_t, &batch.t)?;
-        let err = ((pred - &batch.x0)?.sqr()? * &batch.mask)?;
+        let err = ((&pred - &batch.x0)?.sqr()? * &batch.mask)?;
         let per_row = err.sum((1, 2))?;
         let weighted = (per_row * Tensor::from_vec(w, ts.len(), &self.device)?)?;
         let count = batch.mask.sum_all()?;
-        Ok(weighted.sum_all()?.broadcast_div(&count)?)
+        let x0_loss = weighted.sum_all()?.broadcast_div(&count)?;
+        if self.cfg.bone_weight == 0.0 {
+            return Ok(x0_loss);
+        }
+        let bone = batch.bones.loss(&pred, self.meta.sigma_p)?;
+        Ok((x0_loss + (bone * f64::from(self.cfg.bone_weight))?)?)
     }
 
     /// One optimiser step; returns the loss, gradient norm and learning rate.
@@ -532,4 +634,94 @@ fn progress_bar(done: u64, total: u64, width: usize) -> String {
     let filled = ((done as f64 / total.max(1) as f64) * width as f64).round() as usize;
     let filled = filled.min(width);
     format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3-node chain 0 → 1 → 2 along +Y with bones of 0.2, plus a 0.001 stub bone (node 3)
+    /// that the term must skip.
+    fn chain() -> RigCondition {
+        let rest = [
+            [0.0, 0.0, 0.0],
+            [0.0, 0.2, 0.0],
+            [0.0, 0.4, 0.0],
+            [0.0, 0.401, 0.0],
+        ];
+        let feats = vec![vec![0.0; 2]; 4];
+        RigCondition::new(
+            &rest,
+            &feats,
+            &[None, Some(0), Some(1), Some(2)],
+            &Device::Cpu,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn bone_term_is_zero_at_the_target_and_grows_with_stretch() {
+        let sigma = 0.1;
+        // The GT frame bends node 2 sideways, keeping both bone lengths.
+        let gt = vec![
+            Vec3::ZERO,
+            Vec3::ZERO,
+            Vec3::new(2.0, -2.0, 0.0),
+            Vec3::ZERO,
+        ];
+        let rows = vec![(chain(), gt.clone())];
+        let bones = Bones::new(&rows, &[1.0], 5, sigma, &Device::Cpu).unwrap();
+        assert_eq!(bones.child.dim(0).unwrap(), 2, "the stub bone is skipped");
+        let as_pred = |x: &[Vec3]| {
+            let mut v = vec![0f32; 15];
+            for (j, p) in x.iter().enumerate() {
+                v[j * 3..j * 3 + 3].copy_from_slice(&p.to_array());
+            }
+            Tensor::from_vec(v, (1, 5, 3), &Device::Cpu).unwrap()
+        };
+        let at_target = bones.loss(&as_pred(&gt), sigma).unwrap();
+        assert!(at_target.to_scalar::<f32>().unwrap() < 1e-8);
+        // Stretch the first bone by 10 % (0.02 = 0.2 σ): relative error² 0.01 over 2 bones
+        // for bone 1, and bone 2 keeps its length only if node 2 moves too — it does not.
+        let mut stretched = gt.clone();
+        stretched[1].y += 0.2;
+        let var = candle_core::Var::from_tensor(&as_pred(&stretched)).unwrap();
+        let loss = bones.loss(var.as_tensor(), sigma).unwrap();
+        let value = loss.to_scalar::<f32>().unwrap();
+        assert!(value > 0.004, "stretching must cost: {value}");
+        let grad = loss.backward().unwrap();
+        let g = grad
+            .get(var.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        assert!(
+            g.to_scalar::<f32>().unwrap() > 0.0,
+            "the term must pass gradients"
+        );
+    }
+
+    #[test]
+    fn bone_term_fades_with_noise_level() {
+        let rows = vec![(chain(), vec![Vec3::ZERO; 4])];
+        let pred = Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap();
+        let pred = (pred + 0.5).unwrap();
+        let loss_at = |a: f32| {
+            let bones = Bones::new(&rows, &[a], 4, 0.1, &Device::Cpu).unwrap();
+            bones.loss(&pred, 0.1).unwrap().to_scalar::<f32>().unwrap()
+        };
+        // A uniform shift keeps bone lengths: zero at any level.
+        assert!(loss_at(1.0) < 1e-8);
+        let mut bent = vec![Vec3::ZERO; 4];
+        bent[2] = Vec3::new(0.0, 1.0, 0.0);
+        let rows = vec![(chain(), bent)];
+        let at = |a: f32| {
+            let bones = Bones::new(&rows, &[a], 4, 0.1, &Device::Cpu).unwrap();
+            bones.loss(&pred, 0.1).unwrap().to_scalar::<f32>().unwrap()
+        };
+        let (low, high) = (at(1.0), at(0.1));
+        assert!(low > 0.0 && (high / low - 0.1).abs() < 1e-4, "{low} {high}");
+    }
 }

@@ -276,29 +276,13 @@ fn mesh(
         }
         influences.offsets.push(influences.joints.len() as u32);
     }
-    let normals = vertex_normals(&positions, &triangles);
+    let normals = models::rig::import::face_normals(&positions, &triangles);
     Ok(Mesh {
         positions,
         normals,
         triangles,
         influences,
     })
-}
-
-/// Area-weighted vertex normals; vertices on no (non-degenerate) triangle get +Y.
-fn vertex_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
-    let mut normals = vec![Vec3::ZERO; positions.len()];
-    for t in triangles {
-        let [a, b, c] = t.map(|i| i as usize);
-        let n = (positions[b] - positions[a]).cross(positions[c] - positions[a]);
-        for i in [a, b, c] {
-            normals[i] += n;
-        }
-    }
-    normals
-        .into_iter()
-        .map(|n| n.try_normalize().unwrap_or(Vec3::Y))
-        .collect()
 }
 
 #[cfg(test)]

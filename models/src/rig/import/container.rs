@@ -10,9 +10,7 @@ use base64::Engine as _;
 use super::error::ImportError;
 use super::json::Root;
 
-const GLB_MAGIC: &[u8; 4] = b"glTF";
-const CHUNK_JSON: u32 = 0x4E4F_534A;
-const CHUNK_BIN: u32 = 0x004E_4942;
+use crate::rig::glb::{self, GlbError};
 
 /// The parsed document with every buffer resolved to bytes.
 pub(crate) struct Document<'a> {
@@ -27,9 +25,12 @@ pub(crate) struct Document<'a> {
 
 /// Parses GLB or glTF JSON bytes and resolves the buffers.
 pub(crate) fn parse(bytes: &[u8]) -> Result<Document<'_>, ImportError> {
-    let (json, bin, is_glb) = if bytes.starts_with(GLB_MAGIC) {
-        let (json, bin) = split_glb(bytes)?;
-        (json, bin, true)
+    let (json, bin, is_glb) = if glb::is_glb(bytes) {
+        let chunks = glb::split_glb(bytes).map_err(|e| match e {
+            GlbError::Malformed(m) | GlbError::Json(m) => ImportError::Glb(m),
+            other => ImportError::Glb(other.to_string()),
+        })?;
+        (chunks.json, chunks.bin, true)
     } else if starts_json_object(bytes) {
         (bytes, None, false)
     } else {
@@ -75,79 +76,6 @@ fn starts_json_object(bytes: &[u8]) -> bool {
         .iter()
         .find(|b| !b.is_ascii_whitespace())
         .is_some_and(|&b| b == b'{')
-}
-
-fn read_u32(bytes: &[u8], at: usize) -> Option<u32> {
-    let b = bytes.get(at..at.checked_add(4)?)?;
-    Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-}
-
-/// Splits a GLB into its JSON chunk and optional BIN chunk, checking every length.
-fn split_glb(bytes: &[u8]) -> Result<(&[u8], Option<&[u8]>), ImportError> {
-    let glb = |m: String| ImportError::Glb(m);
-    if bytes.len() < 12 {
-        return Err(glb(format!(
-            "truncated: {} bytes, the header alone needs 12",
-            bytes.len()
-        )));
-    }
-    let version = read_u32(bytes, 4).unwrap_or(0);
-    if version != 2 {
-        return Err(glb(format!(
-            "version {version}, only version 2 is supported"
-        )));
-    }
-    let declared = read_u32(bytes, 8).unwrap_or(0) as usize;
-    if declared > bytes.len() {
-        return Err(glb(format!(
-            "truncated: the header declares {declared} bytes but only {} are present",
-            bytes.len()
-        )));
-    }
-    if declared < 20 {
-        return Err(glb(format!(
-            "the header declares a total length of {declared} bytes, too short for a JSON chunk"
-        )));
-    }
-    let data = &bytes[..declared];
-    let mut at = 12usize;
-    let mut json = None;
-    let mut bin = None;
-    let mut chunk = 0usize;
-    while at < data.len() {
-        let (Some(len), Some(kind)) = (read_u32(data, at), read_u32(data, at + 4)) else {
-            return Err(glb(format!(
-                "chunk {chunk} header at byte {at} is cut off by the end of the file"
-            )));
-        };
-        let start = at + 8;
-        let end = start
-            .checked_add(len as usize)
-            .filter(|&e| e <= data.len())
-            .ok_or_else(|| {
-                glb(format!(
-                    "chunk {chunk} declares {len} bytes at byte {start}, past the end of the file ({} bytes)",
-                    data.len()
-                ))
-            })?;
-        let body = &data[start..end];
-        match (chunk, kind) {
-            (0, CHUNK_JSON) => json = Some(body),
-            (0, other) => {
-                return Err(glb(format!(
-                    "the first chunk must be JSON, found type 0x{other:08X}"
-                )));
-            }
-            (1, CHUNK_BIN) => bin = Some(body),
-            // Later chunks of unknown type are to be ignored (spec §4.4.3.1).
-            _ => {}
-        }
-        // Chunks are 4-byte aligned; tolerate writers that forgot the final padding.
-        at = end.saturating_add(3) & !3;
-        chunk += 1;
-    }
-    let json = json.ok_or_else(|| glb("no JSON chunk".to_string()))?;
-    Ok((json, bin))
 }
 
 fn shorten(uri: &str) -> String {
@@ -233,6 +161,9 @@ fn decode_data_uri(buffer: usize, uri: &str) -> Result<Vec<u8>, ImportError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const CHUNK_JSON: u32 = 0x4E4F_534A;
+    const CHUNK_BIN: u32 = 0x004E_4942;
 
     fn glb(json: &[u8], bin: Option<&[u8]>) -> Vec<u8> {
         let mut j = json.to_vec();

@@ -306,8 +306,9 @@ fn triangles(mode: u32, idx: &[u32]) -> Option<Vec<[u32; 3]>> {
     }
 }
 
-/// Area-weighted vertex normals from triangles (for primitives without NORMAL).
-pub(crate) fn face_normals(positions: &[Vec3], tris: &[[u32; 3]]) -> Vec<Vec3> {
+/// Area-weighted vertex normals from triangles (for primitives without NORMAL, and for
+/// structured uploads); a vertex on no non-degenerate triangle gets +Y.
+pub fn face_normals(positions: &[Vec3], tris: &[[u32; 3]]) -> Vec<Vec3> {
     let mut n = vec![Vec3::ZERO; positions.len()];
     for t in tris {
         let [a, b, c] = t.map(|i| positions[i as usize]);

@@ -51,6 +51,7 @@ use std::sync::Arc;
 use glam::Mat4;
 
 pub use error::ImportError;
+pub use mesh::face_normals;
 
 use crate::rig::types::Rig;
 use container::Document;
