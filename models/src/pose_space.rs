@@ -16,6 +16,9 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use glam::Vec3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::data::builder::NormalisedRig;
 use crate::diffusion::{self, Guidance, Job, JobKind, JobSpec, Sampler, step_jobs};
@@ -161,7 +164,10 @@ pub enum JobRequest {
         handles: Vec<Handle>,
         /// Joints (indices into [`Rig::joints`]) to keep at their start (or rest) position.
         pins: Vec<usize>,
-        /// The pose to start from (its inversion seeds the sampler); rest noise otherwise.
+        /// The pose to start from (the rest pose when `None`). It is inverted to its noise, and
+        /// the guided sampler decodes from there, so the edit stays close to it; with
+        /// `count > 1`, pose k ≥ 1 starts from that noise slerped towards fresh noise
+        /// ([`EDIT_ALTERNATIVE_MIX`]) for alternative solutions.
         start: Option<Vec<Vec3>>,
         /// Guidance strength (the step along −∇E).
         strength: f32,
@@ -610,9 +616,10 @@ impl PoseSpace {
                 if !(strength.is_finite() && strength >= 0.0) {
                     return Err(invalid("strength", format!("{strength} must be ≥ 0")));
                 }
+                // The rest pose is the zero offset.
                 let start_x0 = match &start {
-                    Some(p) => Some(rig.x0_of(p, sigma, "start")?),
-                    None => None,
+                    Some(p) => rig.x0_of(p, sigma, "start")?,
+                    None => vec![0.0; rig.norm.rest.len() * 3],
                 };
                 let mut gh = Vec::new();
                 for (i, h) in handles.iter().enumerate() {
@@ -632,10 +639,11 @@ impl PoseSpace {
                 }
                 for (i, &j) in pins.iter().enumerate() {
                     let node = rig.node(j, &format!("pins[{i}]"))?;
-                    let target = match &start_x0 {
-                        Some(x) => [x[node * 3], x[node * 3 + 1], x[node * 3 + 2]],
-                        None => [0.0; 3],
-                    };
+                    let target = [
+                        start_x0[node * 3],
+                        start_x0[node * 3 + 1],
+                        start_x0[node * 3 + 2],
+                    ];
                     gh.push(diffusion::Handle {
                         node,
                         target,
@@ -647,32 +655,18 @@ impl PoseSpace {
                     bones: None,
                     scale: strength,
                     max_ratio: EDIT_MAX_RATIO,
+                    impute: true,
                 };
                 let finish = Finish::Edited { handles };
-                match start_x0 {
-                    Some(x) => {
-                        let job =
-                            self.engine_job(rig, JobKind::Invert { steps }, 1, seed, Some(x))?;
-                        let next = Next::Guide {
-                            guidance,
-                            steps,
-                            count,
-                            seed,
-                        };
-                        (job, next, finish)
-                    }
-                    None => {
-                        let kind = JobKind::Guided {
-                            sampler: Sampler::Ddim { steps, eta: 0.0 },
-                            guidance,
-                        };
-                        (
-                            self.engine_job(rig, kind, count, seed, None)?,
-                            Next::Done,
-                            finish,
-                        )
-                    }
-                }
+                let job =
+                    self.engine_job(rig, JobKind::Invert { steps }, 1, seed, Some(start_x0))?;
+                let next = Next::Guide {
+                    guidance,
+                    steps,
+                    count,
+                    seed,
+                };
+                (job, next, finish)
             }
         };
         Ok(PoseJob {
@@ -749,7 +743,7 @@ impl PoseSpace {
                 count,
                 seed,
             } => {
-                let start: Vec<f32> = (0..count).flat_map(|_| out.iter().copied()).collect();
+                let start = edit_starts(&out, count, seed);
                 let kind = JobKind::Guided {
                     sampler: Sampler::Ddim { steps, eta: 0.0 },
                     guidance,
@@ -840,6 +834,28 @@ impl PoseSpace {
 /// Guidance may move a row at most this many times its unguided update per step (Motion
 /// Modes-style clipping).
 const EDIT_MAX_RATIO: f32 = 2.0;
+
+/// How far (slerp fraction towards fresh noise) alternative edit solutions start from the
+/// start pose's inverted noise: enough for visibly different poses, little enough that they
+/// stay near the start pose.
+pub const EDIT_ALTERNATIVE_MIX: f32 = 0.25;
+
+/// The starting noise of each of an edit's `count` rows: row 0 is the inverted start itself,
+/// row k ≥ 1 that noise slerped by [`EDIT_ALTERNATIVE_MIX`] towards fresh noise from
+/// `(seed, stream k)` (variance-preserving, reproducible).
+fn edit_starts(latent: &[f32], count: usize, seed: u64) -> Vec<f32> {
+    let mut starts = Vec::with_capacity(latent.len() * count);
+    starts.extend_from_slice(latent);
+    for k in 1..count {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(k as u64);
+        let z: Vec<f32> = (0..latent.len())
+            .map(|_| StandardNormal.sample(&mut rng))
+            .collect();
+        starts.extend(diffusion::slerp(latent, &z, EDIT_ALTERNATIVE_MIX));
+    }
+    starts
+}
 
 /// Mean distance over the model nodes between two poses given per joint.
 fn mean_node_error(rig: &Rig, a: &[Vec3], b: &[Vec3]) -> f32 {

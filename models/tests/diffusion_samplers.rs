@@ -254,6 +254,7 @@ fn handles() -> Guidance {
         bones: None,
         scale: 1.0,
         max_ratio: 2.0,
+        impute: false,
     }
 }
 
@@ -278,6 +279,34 @@ fn guidance_reduces_the_handle_energy() {
     zero.scale = 0.0;
     let same = diffusion::guided(&m, &r, 4, sampler, zero, 3, None).unwrap();
     assert!(max_abs_diff(&same, &free) < 1e-5);
+}
+
+#[test]
+fn imputation_puts_the_handles_on_their_targets() {
+    let m = model(8);
+    let r = rig(&m, 10, 9);
+    let mut g = handles();
+    g.impute = true;
+    let sampler = Sampler::Ddim {
+        steps: 10,
+        eta: 0.0,
+    };
+    let out = diffusion::guided(&m, &r, 3, sampler, g.clone(), 4, None).unwrap();
+    let free = diffusion::sample(&m, &r, 3, sampler, 4).unwrap();
+    for (row, pose) in out.chunks(30).enumerate() {
+        for h in &g.handles {
+            for k in 0..3 {
+                let v = pose[h.node * 3 + k];
+                assert!(
+                    (v - h.target[k]).abs() < 1e-5,
+                    "row {row} node {}: {v}",
+                    h.node
+                );
+            }
+        }
+    }
+    // The other nodes are the network's, not the unguided sample's.
+    assert!(max_abs_diff(&out, &free) > 1e-3);
 }
 
 #[test]

@@ -195,6 +195,45 @@ async fn every_rpc_round_trips() {
             .all(|r| r.residuals.len() == 1 && r.residuals[0].is_finite())
     );
 
+    // Without a start pose the edit starts from rest: it moves the handle's joint towards its
+    // target, its alternatives differ, and the same seed repeats exactly.
+    let offset = 0.15 * bbox_diagonal(&rest_pose(&info));
+    let mut target = rest_pose(&info).positions[joint as usize];
+    target.y += offset;
+    let edit_req = pb::ProjectEditRequest {
+        rig: client::rig_id(&info.rig_id),
+        handles: vec![pb::Handle {
+            joint,
+            target: Some(target),
+            weight: None,
+        }],
+        pins: vec![],
+        start: None,
+        strength: None,
+        steps: 10,
+        count: 2,
+        seed: 9,
+        output: None,
+    };
+    let a = client.project_edit(edit_req.clone()).await.expect("edit");
+    let b = client.project_edit(edit_req).await.expect("edit again");
+    let (pa, pb_) = (a.poses.expect("poses"), b.poses.expect("poses"));
+    assert_eq!(max_diff(&pa, &pb_), 0.0, "same seed, same edit");
+    for r in &a.residuals {
+        assert!(
+            r.residuals[0] < 0.6 * offset,
+            "the handle moved too little: residual {} of {offset}",
+            r.residuals[0]
+        );
+    }
+    let (p0, p1) = (&pa.poses[0].positions, &pa.poses[1].positions);
+    let spread = p0
+        .iter()
+        .zip(p1)
+        .map(|(u, v)| (u.x - v.x).abs() + (u.y - v.y).abs() + (u.z - v.z).abs())
+        .fold(0.0f32, f32::max);
+    assert!(spread > 1e-4, "alternative solutions are identical");
+
     // SampleStream: chunk i is exactly Sample(count = chunk length, seed = seed + i).
     let mut sreq = sample_req(&info.rig_id, 5, 40, 3);
     sreq.chunk_size = 2;

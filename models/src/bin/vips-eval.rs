@@ -182,15 +182,9 @@ fn main() -> anyhow::Result<()> {
             .sum::<f64>()
             / (gt.len() * rest.len()).max(1) as f64;
 
-        // Edits: 1–3 handles from held-out GT poses; ProjectEdit from the rest pose (the same
-        // start as FABRIK) and from fresh noise (a random plausible pose meeting the handles).
-        let rest_pose: Vec<Vec3> = rig
-            .joints
-            .iter()
-            .map(|j| j.rest_world.w_axis.truncate())
-            .collect();
-        let (mut e_model, mut e_noise, mut e_ik, mut e_rest, mut n_e) =
-            (0f64, 0f64, 0f64, 0f64, 0usize);
+        // Edits: 1–3 handles from held-out GT poses; ProjectEdit from the rest pose (its
+        // default start, and FABRIK's).
+        let (mut e_model, mut e_ik, mut e_rest, mut n_e) = (0f64, 0f64, 0f64, 0usize);
         let edit_poses = eval::subsample(&gt, args.edits, seed ^ 0xED17);
         for (k, pose) in edit_poses.iter().enumerate() {
             let handles_n = 1 + k % 3;
@@ -203,13 +197,13 @@ fn main() -> anyhow::Result<()> {
                     weight: 1.0,
                 })
                 .collect();
-            let edit = |start: Option<Vec<Vec3>>| -> anyhow::Result<Vec<[f32; 3]>> {
+            let edit = || -> anyhow::Result<Vec<[f32; 3]>> {
                 let JobOutput::Edited { poses, .. } = space.run(
                     &prepared,
                     JobRequest::Edit {
                         handles: handles.clone(),
                         pins: vec![],
-                        start,
+                        start: None,
                         strength: args.strength,
                         steps: args.steps,
                         count: 1,
@@ -221,22 +215,19 @@ fn main() -> anyhow::Result<()> {
                 };
                 Ok(prepared.nodes_normalised(&poses[0]))
             };
-            let from_rest = edit(Some(rest_pose.clone()))?;
-            let from_noise = edit(None)?;
+            let from_rest = edit()?;
             let constrained: Vec<usize> = targets.iter().map(|t| t.0).collect();
             let ik = eval::fabrik(&rest, &parents, &targets, 50)?;
             e_model += eval::edit_error(&from_rest, pose, &constrained)?;
-            e_noise += eval::edit_error(&from_noise, pose, &constrained)?;
             e_ik += eval::edit_error(&ik, pose, &constrained)?;
             e_rest += eval::edit_error(&rest, pose, &constrained)?;
             n_e += 1;
         }
         let n_e = n_e.max(1) as f64;
         edit_lines.push(format!(
-            "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+            "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
             rec.family,
             e_model / n_e,
-            e_noise / n_e,
             e_ik / n_e,
             e_rest / n_e,
             inv_err,
@@ -259,7 +250,7 @@ fn main() -> anyhow::Result<()> {
             });
         }
         eprintln!(
-            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} (noise {:.4}) vs ik {:.4} ({sample_s:.1} s)",
+            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} vs ik {:.4} ({sample_s:.1} s)",
             scores.fsd,
             scores.precision,
             scores.recall,
@@ -267,7 +258,6 @@ fn main() -> anyhow::Result<()> {
             scores.bone_err,
             inv_err,
             e_model / n_e,
-            e_noise / n_e,
             e_ik / n_e
         );
     }
@@ -302,17 +292,17 @@ fn main() -> anyhow::Result<()> {
         md,
         "\n## Edits and inversion\n\nEdit error: mean error of the unconstrained nodes against the \
          held-out GT pose (normalised units), {} edits per rig with 1–3 handles; ProjectEdit \
-         (DDIM {} steps, strength {}) started from the rest pose (inverted, like a DCC edit of \
-         the current pose) and from fresh noise, FABRIK from rest with the same handles, and the \
+         (DDIM {} steps, strength {}) from its default start, the rest pose (inverted, then \
+         guided decoding), FABRIK from rest with the same handles, and the \
          rest pose itself. Inversion: MPJPE of Invert → re-sample (DDIM {} steps) on 16 GT poses, beside \
          the mean GT offset from rest for scale.\n",
         args.edits, args.steps, args.strength, args.steps
     )?;
     writeln!(
         md,
-        "| rig | family | ProjectEdit (from rest) | ProjectEdit (from noise) | FABRIK | rest | inversion MPJPE | mean GT offset |"
+        "| rig | family | ProjectEdit | FABRIK | rest | inversion MPJPE | mean GT offset |"
     )?;
-    writeln!(md, "|---|---|---|---|---|---|---|---|")?;
+    writeln!(md, "|---|---|---|---|---|---|---|")?;
     for l in &edit_lines {
         writeln!(md, "{l}")?;
     }

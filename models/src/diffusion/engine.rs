@@ -278,7 +278,13 @@ pub fn step_jobs(
             .current()
             .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
         for r in 0..job.rows {
-            let pred = &x0[(row0 + r) * jmax * 3..][..n * 3];
+            let mut imputed;
+            let mut pred = &x0[(row0 + r) * jmax * 3..][..n * 3];
+            if let Some(g) = job.guidance.as_ref().filter(|g| g.impute) {
+                imputed = pred.to_vec();
+                g.impute_into(&mut imputed);
+                pred = &imputed;
+            }
             let x = &mut job.x[r * n * 3..(r + 1) * n * 3];
             let rng = &mut job.rngs[r];
             for (xv, &p) in x.iter_mut().zip(pred) {

@@ -63,6 +63,11 @@ pub struct Guidance {
     pub scale: f32,
     /// Largest ratio of the guidance displacement's norm to the unguided update's norm.
     pub max_ratio: f32,
+    /// Also impute: in every update, replace the handle nodes' x̂0 by their targets
+    /// (inpainting-style). The state then carries the handles, the network moves the rest of
+    /// the body to match them in the following steps, and the final pose meets them. Without
+    /// it, the clipped gradient alone may stop short of a far target.
+    pub impute: bool,
 }
 
 impl Guidance {
@@ -134,6 +139,37 @@ impl Guidance {
             );
         }
         Ok(())
+    }
+
+    /// Overwrites the handle nodes of one row's x̂0 (`n×3` offsets) with their targets (the
+    /// weighted mean target where several handles share a node), when [`Guidance::impute`]
+    /// is set. Nodes were validated against the rig when the job was built.
+    pub(crate) fn impute_into(&self, x0: &mut [f32]) {
+        if !self.impute {
+            return;
+        }
+        let mut acc: Vec<(usize, [f32; 4])> = Vec::new();
+        for h in self.handles.iter().filter(|h| h.weight > 0.0) {
+            let i = match acc.iter().position(|(n, _)| *n == h.node) {
+                Some(i) => i,
+                None => {
+                    acc.push((h.node, [0.0; 4]));
+                    acc.len() - 1
+                }
+            };
+            let a = &mut acc[i].1;
+            for k in 0..3 {
+                a[k] += h.weight * h.target[k];
+            }
+            a[3] += h.weight;
+        }
+        for (node, a) in acc {
+            if let Some(slot) = x0.get_mut(node * 3..node * 3 + 3) {
+                for k in 0..3 {
+                    slot[k] = a[k] / a[3];
+                }
+            }
+        }
     }
 
     /// E of one pose (`x0`: n×3 offsets) evaluated on the host; used by tests and callers

@@ -86,6 +86,18 @@ pub fn rest_pose(info: &pb::RigInfo) -> pb::Pose {
     }
 }
 
+/// The diagonal of a pose's bounding box (the scale of a rig).
+pub fn bbox_diagonal(pose: &pb::Pose) -> f32 {
+    let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+    for p in &pose.positions {
+        for (k, v) in [p.x, p.y, p.z].into_iter().enumerate() {
+            lo[k] = lo[k].min(v);
+            hi[k] = hi[k].max(v);
+        }
+    }
+    (0..3).map(|k| (hi[k] - lo[k]).powi(2)).sum::<f32>().sqrt()
+}
+
 /// Index of the first model node (the hips in the procedural rigs).
 pub fn first_node(info: &pb::RigInfo) -> u32 {
     info.joints
