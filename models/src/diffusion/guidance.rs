@@ -158,15 +158,15 @@ impl Guidance {
                 }
             };
             let a = &mut acc[i].1;
-            for k in 0..3 {
-                a[k] += h.weight * h.target[k];
+            for (ak, tk) in a.iter_mut().zip(&h.target) {
+                *ak += h.weight * tk;
             }
             a[3] += h.weight;
         }
         for (node, a) in acc {
             if let Some(slot) = x0.get_mut(node * 3..node * 3 + 3) {
-                for k in 0..3 {
-                    slot[k] = a[k] / a[3];
+                for (sk, ak) in slot.iter_mut().zip(&a) {
+                    *sk = ak / a[3];
                 }
             }
         }
