@@ -11,8 +11,9 @@
 //! pose) run their phases one after another inside the same job, each phase stepped like any
 //! other job.
 
+use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use candle_core::Device;
 use glam::Vec3;
@@ -224,6 +225,10 @@ pub struct PreparedPoseRig {
     net: Arc<PreparedRig>,
     /// Node index of each joint, for joints that are model nodes.
     node_of_joint: Vec<Option<usize>>,
+    /// The rest pose inverted with each DDIM step count, kept by the first edit without a
+    /// start pose so later ones skip the inversion (at most [`REST_LATENTS_PER_RIG`] step
+    /// counts of nodes × 3 floats, so the rig store's memory bound stays honest).
+    rest_latents: Mutex<HashMap<usize, Arc<[f32]>>>,
 }
 
 impl PreparedPoseRig {
@@ -339,6 +344,8 @@ enum Next {
         steps: usize,
         count: usize,
         seed: u64,
+        /// The start was the rest pose: keep its latent in the rig's cache.
+        cache_rest: bool,
     },
 }
 
@@ -467,6 +474,7 @@ impl PoseSpace {
             norm,
             net,
             node_of_joint,
+            rest_latents: Mutex::new(HashMap::new()),
         }))
     }
 
@@ -658,15 +666,38 @@ impl PoseSpace {
                     impute: true,
                 };
                 let finish = Finish::Edited { handles };
-                let job =
-                    self.engine_job(rig, JobKind::Invert { steps }, 1, seed, Some(start_x0))?;
-                let next = Next::Guide {
-                    guidance,
-                    steps,
-                    count,
-                    seed,
+                let cached = match start {
+                    Some(_) => None,
+                    None => rig
+                        .rest_latents
+                        .lock()
+                        .ok()
+                        .and_then(|m| m.get(&steps).cloned()),
                 };
-                (job, next, finish)
+                match cached {
+                    Some(latent) => (
+                        self.guided_job(rig, guidance, steps, count, seed, &latent)?,
+                        Next::Done,
+                        finish,
+                    ),
+                    None => {
+                        let job = self.engine_job(
+                            rig,
+                            JobKind::Invert { steps },
+                            1,
+                            seed,
+                            Some(start_x0),
+                        )?;
+                        let next = Next::Guide {
+                            guidance,
+                            steps,
+                            count,
+                            seed,
+                            cache_rest: start.is_none(),
+                        };
+                        (job, next, finish)
+                    }
+                }
             }
         };
         Ok(PoseJob {
@@ -742,16 +773,41 @@ impl PoseSpace {
                 steps,
                 count,
                 seed,
+                cache_rest,
             } => {
-                let start = edit_starts(&out, count, seed);
-                let kind = JobKind::Guided {
-                    sampler: Sampler::Ddim { steps, eta: 0.0 },
-                    guidance,
-                };
-                self.engine_job(&rig, kind, count, seed, Some(start))?
+                if cache_rest
+                    && let Ok(mut m) = rig.rest_latents.lock()
+                    && m.len() < REST_LATENTS_PER_RIG
+                {
+                    m.insert(steps, out.clone().into());
+                }
+                self.guided_job(&rig, guidance, steps, count, seed, &out)?
             }
         };
         Ok(())
+    }
+
+    /// The guided decode of an edit: `count` rows from the start's latent ([`edit_starts`]).
+    fn guided_job(
+        &self,
+        rig: &Arc<PreparedPoseRig>,
+        guidance: Guidance,
+        steps: usize,
+        count: usize,
+        seed: u64,
+        latent: &[f32],
+    ) -> Result<Job, ModelError> {
+        let kind = JobKind::Guided {
+            sampler: Sampler::Ddim { steps, eta: 0.0 },
+            guidance,
+        };
+        self.engine_job(
+            rig,
+            kind,
+            count,
+            seed,
+            Some(edit_starts(latent, count, seed)),
+        )
     }
 
     /// Advances every unfinished job by one step in one batched forward, then starts the next
@@ -834,6 +890,9 @@ impl PoseSpace {
 /// Guidance may move a row at most this many times its unguided update per step (Motion
 /// Modes-style clipping).
 const EDIT_MAX_RATIO: f32 = 2.0;
+
+/// Step counts whose inverted rest pose one rig keeps (callers use one or two).
+pub const REST_LATENTS_PER_RIG: usize = 4;
 
 /// How far (slerp fraction towards fresh noise) alternative edit solutions start from the
 /// start pose's inverted noise: enough for visibly different poses, little enough that they
