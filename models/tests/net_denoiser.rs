@@ -162,6 +162,35 @@ fn fused_and_differentiable_ops_agree() {
 }
 
 #[test]
+fn sharded_forward_matches_the_single_threaded_one() {
+    // With more than one compute thread, a fused forward of several rows runs as
+    // concurrent single-threaded shards; it must give what one thread gives.
+    let cfg = small_config();
+    let (model, _vm) = random_model(&cfg, 17);
+    let a = model.prepare(&random_rig(6, cfg.feature_dim, 18)).unwrap();
+    let b = model.prepare(&random_rig(11, cfg.feature_dim, 19)).unwrap();
+    let rows = vec![&a, &b, &b, &a, &b];
+    let (x, t) = batch(&rows, 11, 20);
+    let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
+    let sharded = flat(model.forward_with(&rows, &x, &t, Ops::Fused).unwrap());
+    let serial = flat(
+        models::net::single_threaded(|| model.forward_with(&rows, &x, &t, Ops::Fused)).unwrap(),
+    );
+    assert!(
+        sharded.iter().any(|v| v.abs() > 1e-3),
+        "output is all zeros"
+    );
+    let diff = max_abs_diff(&sharded, &serial);
+    assert!(diff < 1e-6, "sharded vs single-threaded differ by {diff}");
+    // Row order is kept: row 1 alone gives row 1 of the batch.
+    let (x1, t1) = (x.narrow(0, 1, 1).unwrap(), t.narrow(0, 1, 1).unwrap());
+    let one = flat(model.forward_with(&[&b], &x1, &t1, Ops::Fused).unwrap());
+    let per_row = 11 * 3;
+    let diff = max_abs_diff(&one, &sharded[per_row..2 * per_row]);
+    assert!(diff < 1e-5, "row 1 moved or changed by {diff}");
+}
+
+#[test]
 fn padding_does_not_change_a_rows_output() {
     let cfg = small_config();
     let (model, _vm) = random_model(&cfg, 11);

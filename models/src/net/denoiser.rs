@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 use super::NetError;
 use super::attention::{Block, Dims, RelTables};
@@ -12,6 +13,20 @@ use super::fast::{self, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops};
 use super::relations::RigCondition;
 use crate::diffusion::Schedule;
+
+/// Most tokens per shard of a data-parallel fused forward (at least one row per shard):
+/// small enough that a shard's activations stay in a core's L2 cache (512 tokens: ~1 MB for
+/// the fused QKV projection at d 128), large enough that each GEMM amortises its packing.
+/// `VIPS_SHARD_TOKENS` overrides it (for benchmarks).
+const SHARD_TOKENS: usize = 512;
+
+fn shard_tokens() -> usize {
+    std::env::var("VIPS_SHARD_TOKENS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&v| v > 0)
+        .unwrap_or(SHARD_TOKENS)
+}
 
 /// Additive logit for padded keys: far below any real logit, yet finite so that a fully
 /// padded query row (whose output is discarded) cannot produce NaN.
@@ -65,6 +80,7 @@ impl PreparedRig {
     /// Bytes held by the cached tensors (for cache accounting).
     pub fn tensor_bytes(&self) -> usize {
         4 * (self.token.elem_count() + self.rel_query.elem_count() + self.rel_key.elem_count())
+            + self.rel_index.bytes()
     }
 }
 
@@ -260,6 +276,13 @@ impl Denoiser {
         ops: Ops,
     ) -> Result<Tensor, NetError> {
         let (b, jmax) = self.check_inputs(rows, x_t, t)?;
+        // Inside a shard fast::threads() is 1, so this splits once.
+        let threads = fast::threads();
+        if ops == Ops::Fused && threads > 1 && b > 1 {
+            // A multiple of the thread count, so every core gets the same number of shards.
+            let rounds = (b * jmax).div_ceil(threads * shard_tokens());
+            return self.forward_sharded(rows, x_t, t, (rounds * threads).min(b));
+        }
         let d = self.cfg.d_model;
         let ts: Vec<f32> = t.to_dtype(DType::F32)?.to_vec1()?;
         let mut c_in = Vec::with_capacity(b);
@@ -347,6 +370,39 @@ impl Denoiser {
             out = out.broadcast_mul(&v)?;
         }
         Ok(out)
+    }
+
+    /// The fused forward as `shards` concurrent single-threaded forwards over contiguous
+    /// groups of rows, concatenated back in order. Rows are independent, so this changes no
+    /// result; it replaces ~20 thread hand-offs per forward (each GEMM, attention and
+    /// element-wise pass split across the cores) by one, and keeps both cores busy on the
+    /// small products (a few hundred tokens × 128) that a split GEMM cannot fill.
+    fn forward_sharded(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+        shards: usize,
+    ) -> Result<Tensor, NetError> {
+        let b = rows.len();
+        let bounds: Vec<(usize, usize)> = (0..shards)
+            .map(|s| (s * b / shards, (s + 1) * b / shards))
+            .collect();
+        let parts: Vec<Result<Tensor, NetError>> = bounds
+            .par_iter()
+            .map(|&(lo, hi)| {
+                fast::serial(|| {
+                    self.forward_with(
+                        &rows[lo..hi],
+                        &x_t.narrow(0, lo, hi - lo)?,
+                        &t.narrow(0, lo, hi - lo)?,
+                        Ops::Fused,
+                    )
+                })
+            })
+            .collect();
+        let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
+        Ok(Tensor::cat(&parts, 0)?)
     }
 
     fn check_inputs(

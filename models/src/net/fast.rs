@@ -14,6 +14,7 @@
 //! They have no backward pass (candle custom ops without `bwd`); training uses
 //! [`super::Ops::Differentiable`]. Tests check both paths agree.
 
+use std::cell::Cell;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
@@ -24,18 +25,21 @@ use super::NetError;
 /// Below this many output values an element-wise pass runs on one thread.
 const PAR_MIN: usize = 1 << 15;
 
-/// The relation classes of every ordered node pair of one rig, row-major n×n:
-/// `[hop class, edge class]` as indices into the R relation embeddings.
+/// The relation classes of every ordered node pair of one rig, as the one-hot table the
+/// attention kernel multiplies by: `onehot[(i·R + c)·npad + j]` = how many of the pair
+/// (i, j)'s two classes (hop class, edge class) equal c (0, 1 or 2), zero for `j ≥ n`.
+/// Rows are padded to `npad`, a multiple of 16, so every vector width reads whole blocks.
 #[derive(Debug)]
 pub(crate) struct RelIndex {
     n: usize,
+    npad: usize,
     relations: usize,
-    classes: Vec<[u8; 2]>,
+    onehot: Vec<f32>,
 }
 
 impl RelIndex {
-    /// Checks that there are n² pairs and every class is below `relations` (the kernel
-    /// relies on this to index without bounds checks).
+    /// Builds the table from the n² pairs' `[hop class, edge class]`, checking that there
+    /// are n² pairs and every class is below `relations`.
     pub(crate) fn new(n: usize, relations: usize, classes: Vec<[u8; 2]>) -> Result<Self, NetError> {
         let ok = classes.len() == n * n
             && classes
@@ -49,11 +53,25 @@ impl RelIndex {
                 ),
             });
         }
+        let npad = n.div_ceil(16) * 16;
+        let mut onehot = vec![0f32; n * relations * npad];
+        for (pair, c) in classes.iter().enumerate() {
+            let (i, j) = (pair / n, pair % n);
+            for &class in c {
+                onehot[(i * relations + usize::from(class)) * npad + j] += 1.0;
+            }
+        }
         Ok(Self {
             n,
+            npad,
             relations,
-            classes,
+            onehot,
         })
+    }
+
+    /// Bytes held by the table (for cache accounting).
+    pub(crate) fn bytes(&self) -> usize {
+        4 * self.onehot.len()
     }
 }
 
@@ -67,8 +85,95 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&
     Ok(&v[a..b])
 }
 
-fn threads() -> usize {
-    candle_core::utils::get_num_threads()
+thread_local! {
+    /// Set while this thread runs one shard of a data-parallel forward ([`serial`]).
+    static SERIAL: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with every kernel of this module single-threaded on the calling thread.
+///
+/// A data-parallel forward runs one shard of batch rows per core; kernels that split their
+/// own work across the pool as well would only add hand-offs between the same two cores.
+pub(crate) fn serial<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SERIAL.set(self.0);
+        }
+    }
+    let _restore = Restore(SERIAL.replace(true));
+    f()
+}
+
+/// Threads a kernel may use: 1 inside [`serial`], else candle's compute thread count.
+pub(crate) fn threads() -> usize {
+    if SERIAL.get() {
+        1
+    } else {
+        candle_core::utils::get_num_threads()
+    }
+}
+
+/// The instruction sets the kernels are built for, best first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Isa {
+    /// AVX-512F + FMA: 16-lane vectors.
+    Avx512,
+    /// AVX2 + FMA: 8-lane vectors.
+    Avx2,
+    /// Portable code (8-lane arrays the compiler may vectorise; no fused multiply-add).
+    Scalar,
+}
+
+/// The best [`Isa`] this CPU runs, detected once. `VIPS_KERNEL_ISA=avx2|scalar` caps it
+/// (for A/B benchmarks of the kernels; the GEMM crate dispatches on its own).
+pub(crate) fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        let cap = std::env::var("VIPS_KERNEL_ISA").unwrap_or_default();
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = is_x86_feature_detected!("fma");
+            if cap != "avx2" && cap != "scalar" && fma && is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if cap != "scalar" && fma && is_x86_feature_detected!("avx2") {
+                return Isa::Avx2;
+            }
+        }
+        let _ = cap;
+        Isa::Scalar
+    })
+}
+
+/// Defines `$name`, which runs the generic kernel `$generic::<F, W>` built for the best
+/// instruction set of this CPU ([`isa`]): `<true, 16>` under AVX-512, `<true, 8>` under
+/// AVX2, `<false, 8>` otherwise.
+macro_rules! isa_kernel {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),* $(,)?) => $generic:ident) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                fn v4($($a: $t),*) {
+                    $generic::<true, 16>($($a),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($a: $t),*) {
+                    $generic::<true, 8>($($a),*)
+                }
+                match isa() {
+                    // SAFETY: isa() detected AVX-512F and FMA on this CPU.
+                    Isa::Avx512 => return unsafe { v4($($a),*) },
+                    // SAFETY: isa() detected AVX2 and FMA on this CPU.
+                    Isa::Avx2 => return unsafe { v3($($a),*) },
+                    Isa::Scalar => {}
+                }
+            }
+            $generic::<false, 8>($($a),*)
+        }
+    };
 }
 
 /// `a·b + c`: one fused instruction in the FMA builds (`F = true`), plain otherwise (where
@@ -202,7 +307,7 @@ impl LinearOp {
             );
         }
         if self.gelu {
-            if m * n >= PAR_MIN {
+            if m * n >= PAR_MIN && t > 1 {
                 dst.par_chunks_mut(n * 64)
                     .for_each(|c| bias_gelu(c, &self.bias));
             } else {
@@ -246,6 +351,90 @@ impl CustomOp3 for LinearOp {
     }
 }
 
+/// Layer norm over the last dimension (any rank, read as rows of `w.len()` values):
+/// `(x − mean)/√(var + eps)·w + b`, with the two-pass variance.
+///
+/// candle_nn's fused `layer_norm` hands every 128-value row to rayon separately; this one
+/// splits only large inputs, in blocks of rows, and runs serially inside a [`serial`] shard.
+pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor, NetError> {
+    let op = LayerNormOp {
+        weight: w.to_vec1()?,
+        bias: b.to_vec1()?,
+        eps,
+    };
+    Ok(x.contiguous()?.apply_op1_no_bwd(&op)?)
+}
+
+struct LayerNormOp {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    eps: f32,
+}
+
+/// `out ← layer_norm(x)` row by row (`x` holds whole rows of `w.len()` values).
+#[inline(always)]
+fn layer_norm_rows<const F: bool, const W: usize>(
+    x: &[f32],
+    out: &mut [f32],
+    w: &[f32],
+    b: &[f32],
+    eps: f32,
+) {
+    let n = w.len();
+    for (xr, or) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+        let mean = lanes_sum::<W>(xr) / n as f32;
+        let mut acc = [0f32; W];
+        let chunks = xr.chunks_exact(W);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for k in 0..W {
+                let dv = c[k] - mean;
+                acc[k] = fmadd::<F>(dv, dv, acc[k]);
+            }
+        }
+        let var = (acc.iter().sum::<f32>()
+            + rest.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>())
+            / n as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (((o, &v), &g), &bb) in or.iter_mut().zip(xr).zip(w).zip(b) {
+            *o = fmadd::<F>((v - mean) * inv, g, bb);
+        }
+    }
+}
+
+isa_kernel!(
+    /// [`layer_norm_rows`] built for this CPU.
+    fn layer_norm_block(x: &[f32], out: &mut [f32], w: &[f32], b: &[f32], eps: f32)
+        => layer_norm_rows
+);
+
+impl CustomOp1 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "vips-layer-norm"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, "layer norm input")?;
+        let n = self.weight.len();
+        if n == 0 || self.bias.len() != n || l.shape().dims().last() != Some(&n) {
+            candle_core::bail!(
+                "layer norm: input {:?}, weight {n}, bias {}",
+                l.shape(),
+                self.bias.len()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        if x.len() >= PAR_MIN && threads() > 1 {
+            let rows = 64 * n;
+            out.par_chunks_mut(rows)
+                .zip(x.par_chunks(rows))
+                .for_each(|(o, xi)| layer_norm_block(xi, o, &self.weight, &self.bias, self.eps));
+        } else {
+            layer_norm_block(x, &mut out, &self.weight, &self.bias, self.eps);
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
 /// Shapes of the fused attention.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct AttnDims {
@@ -275,38 +464,19 @@ struct AttentionOp {
 impl AttentionOp {
     /// One batch row: `p` is its `[J, width]` projection block, `out` its `[J, d]` block.
     fn row(&self, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2_fma() {
-            // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
-            unsafe { attention_row_avx2(self.dims, rel, p, out) };
-            return;
-        }
-        attention_row::<false>(self.dims, rel, p, out);
+        attention_row_isa(self.dims, rel, p, out);
     }
 }
 
-/// Whether this CPU runs the AVX2+FMA builds of the kernels.
-#[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
-    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn attention_row_avx2(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
-    attention_row::<true>(dims, rel, p, out);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn bias_gelu_avx2(v: &mut [f32], bias: &[f32]) {
-    bias_gelu_rows::<true>(v, bias);
-}
+isa_kernel!(
+    /// [`attention_row`] built for this CPU.
+    fn attention_row_isa(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32])
+        => attention_row
+);
 
 /// `v ← GELU(v + bias)` row by row (`v` holds whole rows of `bias.len()` values).
 #[inline(always)]
-fn bias_gelu_rows<const F: bool>(v: &mut [f32], bias: &[f32]) {
+fn bias_gelu_rows<const F: bool, const W: usize>(v: &mut [f32], bias: &[f32]) {
     for row in v.chunks_exact_mut(bias.len()) {
         for (x, &b) in row.iter_mut().zip(bias) {
             *x = gelu::<F>(*x + b);
@@ -314,19 +484,14 @@ fn bias_gelu_rows<const F: bool>(v: &mut [f32], bias: &[f32]) {
     }
 }
 
-fn bias_gelu(v: &mut [f32], bias: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2_fma() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
-        unsafe { bias_gelu_avx2(v, bias) };
-        return;
-    }
-    bias_gelu_rows::<false>(v, bias);
-}
+isa_kernel!(
+    /// [`bias_gelu_rows`] built for this CPU.
+    fn bias_gelu(v: &mut [f32], bias: &[f32]) => bias_gelu_rows
+);
 
-/// `acc += s · x` over 8 lanes (one vector register).
+/// `acc += s · x` over W lanes (one vector register).
 #[inline(always)]
-fn axpy8<const F: bool>(acc: &mut [f32; 8], s: f32, x: &[f32; 8]) {
+fn axpy<const F: bool, const W: usize>(acc: &mut [f32; W], s: f32, x: &[f32; W]) {
     for (a, &xv) in acc.iter_mut().zip(x) {
         *a = fmadd::<F>(s, xv, *a);
     }
@@ -334,12 +499,12 @@ fn axpy8<const F: bool>(acc: &mut [f32; 8], s: f32, x: &[f32; 8]) {
 
 /// Lane-parallel max and sum (fixed order, so results are deterministic) that vectorise.
 #[inline(always)]
-fn lanes_max(v: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; 8];
-    let chunks = v.chunks_exact(8);
+fn lanes_max<const W: usize>(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; W];
+    let chunks = v.chunks_exact(W);
     let rest = chunks.remainder();
     for c in chunks {
-        for k in 0..8 {
+        for k in 0..W {
             acc[k] = acc[k].max(c[k]);
         }
     }
@@ -350,12 +515,12 @@ fn lanes_max(v: &[f32]) -> f32 {
 }
 
 #[inline(always)]
-fn lanes_sum(v: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    let chunks = v.chunks_exact(8);
+fn lanes_sum<const W: usize>(v: &[f32]) -> f32 {
+    let mut acc = [0f32; W];
+    let chunks = v.chunks_exact(W);
     let rest = chunks.remainder();
     for c in chunks {
-        for k in 0..8 {
+        for k in 0..W {
             acc[k] += c[k];
         }
     }
@@ -363,22 +528,28 @@ fn lanes_sum(v: &[f32]) -> f32 {
 }
 
 /// The attention of one batch row, all heads. Per head the row's keys and values are first
-/// gathered into 8-wide blocks (`kᵀ` as `[key block][dim]`, `v` as `[dim block][key]`), so
+/// gathered into W-wide blocks (one vector register: 8 lanes for AVX2, 16 for AVX-512) (`kᵀ` as `[key block][dim]`, `v` as `[dim block][key]`), so
 /// both products run as unit-stride multiply-adds into register accumulators.
 #[inline(always)]
-fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: &mut [f32]) {
+fn attention_row<const F: bool, const W: usize>(
+    dims: AttnDims,
+    rel: &RelIndex,
+    p: &[f32],
+    out: &mut [f32],
+) {
     let (nh, dh, r) = (dims.heads, dims.head_dim, dims.relations);
     let d = nh * dh;
     let width = 3 * d + 2 * nh * r;
     let n = rel.n;
-    let (nb, db) = (n.div_ceil(8), dh.div_ceil(8));
+    let (nb, db) = (n.div_ceil(W), dh.div_ceil(W));
     let scale = 1.0 / (dh as f32).sqrt();
     let mut q = vec![0f32; n * dh];
-    let mut kb = vec![[0f32; 8]; nb * dh]; // kb[jb·dh + e][t] = k[jb·8 + t][e]
-    let mut vb = vec![[0f32; 8]; db * n]; // vb[cb·n + j][t] = v[j][cb·8 + t]
+    let mut kb = vec![[0f32; W]; nb * dh]; // kb[jb·dh + e][t] = k[jb·W + t][e]
+    let mut vb = vec![[0f32; W]; db * n]; // vb[cb·n + j][t] = v[j][cb·W + t]
     let mut qe = vec![0f32; n * r];
-    let mut ke = vec![0f32; n * r];
-    let mut logits = vec![0f32; nb * 8];
+    let npad = rel.npad;
+    let mut ke = vec![0f32; r * npad]; // ke[c·npad + j] = k_j·E_k[c], zero for j ≥ n
+    let mut logits = vec![0f32; nb * W];
     for h in 0..nh {
         let (qo, ko, vo) = (h * dh, d + h * dh, 2 * d + h * dh);
         let (qeo, keo) = (3 * d + h * r, 3 * d + nh * r + h * r);
@@ -386,44 +557,54 @@ fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: 
             for (dst, &src) in q[j * dh..(j + 1) * dh].iter_mut().zip(&pj[qo..qo + dh]) {
                 *dst = src * scale;
             }
-            let (jb, t) = (j / 8, j % 8);
+            let (jb, t) = (j / W, j % W);
             for (e, blk) in kb[jb * dh..(jb + 1) * dh].iter_mut().enumerate() {
                 blk[t] = pj[ko + e];
             }
             for (e, &x) in pj[vo..vo + dh].iter().enumerate() {
-                vb[(e / 8) * n + j][e % 8] = x;
+                vb[(e / W) * n + j][e % W] = x;
             }
             qe[j * r..(j + 1) * r].copy_from_slice(&pj[qeo..qeo + r]);
-            ke[j * r..(j + 1) * r].copy_from_slice(&pj[keo..keo + r]);
+            for (c, &x) in pj[keo..keo + r].iter().enumerate() {
+                ke[c * npad + j] = x;
+            }
         }
         for (i, qi) in q.chunks_exact(dh).enumerate() {
-            // Scores: per block of 8 keys.
-            for (jb, lchunk) in logits.chunks_exact_mut(8).enumerate() {
-                lchunk.copy_from_slice(&weighted_blocks::<F>(qi, &kb[jb * dh..(jb + 1) * dh]));
-            }
             let qei = &qe[i * r..(i + 1) * r];
-            let cls = &rel.classes[i * n..(i + 1) * n];
-            for ((l, c), kej) in logits.iter_mut().zip(cls).zip(ke.chunks_exact(r)) {
-                let (c0, c1) = (usize::from(c[0]), usize::from(c[1]));
-                // SAFETY: RelIndex::new checked every class < relations = r, and qei, kej
-                // both have length r.
-                *l += unsafe {
-                    qei.get_unchecked(c0)
-                        + qei.get_unchecked(c1)
-                        + kej.get_unchecked(c0)
-                        + kej.get_unchecked(c1)
+            let onehot = &rel.onehot[i * r * npad..(i + 1) * r * npad];
+            // Scores, per block of W keys: q·k plus the relation bias
+            // Σ_c (q·E_q[c] + k·E_k[c])·onehot[i, c, j] (R multiply-adds per block, where
+            // looking the classes up would cost 4 scalar loads per key).
+            for (jb, lchunk) in logits.chunks_exact_mut(W).enumerate() {
+                let qk = weighted_blocks::<F, W>(qi, &kb[jb * dh..(jb + 1) * dh]);
+                // Two accumulators over alternating classes, to halve the FMA chain.
+                let (mut b0, mut b1) = ([0f32; W], [0f32; W]);
+                let block = |c: usize| {
+                    let at = c * npad + jb * W;
+                    (block_of::<W>(&ke[at..]), block_of::<W>(&onehot[at..]))
                 };
+                for c in (0..r).step_by(2) {
+                    let (k, m) = block(c);
+                    relation_fma::<F, W>(&mut b0, qei[c], k, m);
+                    if c + 1 < r {
+                        let (k, m) = block(c + 1);
+                        relation_fma::<F, W>(&mut b1, qei[c + 1], k, m);
+                    }
+                }
+                for (t, l) in lchunk.iter_mut().enumerate() {
+                    *l = qk[t] + (b0[t] + b1[t]);
+                }
             }
-            let max = lanes_max(&logits[..n]);
+            let max = lanes_max::<W>(&logits[..n]);
             for l in logits.iter_mut() {
                 *l = fast_exp::<F>(*l - max);
             }
             let w = &logits[..n];
-            let inv = 1.0 / lanes_sum(w);
-            // Outputs: per block of 8 head dimensions.
+            let inv = 1.0 / lanes_sum::<W>(w);
+            // Outputs: per block of W head dimensions.
             let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
-            for (cb, dchunk) in dst.chunks_mut(8).enumerate() {
-                let acc = weighted_blocks::<F>(w, &vb[cb * n..(cb + 1) * n]);
+            for (cb, dchunk) in dst.chunks_mut(W).enumerate() {
+                let acc = weighted_blocks::<F, W>(w, &vb[cb * n..(cb + 1) * n]);
                 for (o, a) in dchunk.iter_mut().zip(acc) {
                     *o = a * inv;
                 }
@@ -432,20 +613,41 @@ fn attention_row<const F: bool>(dims: AttnDims, rel: &RelIndex, p: &[f32], out: 
     }
 }
 
-/// `Σ_u s[u]·blocks[u]` over 8 lanes, with four independent accumulators so consecutive
+/// The first W values of `v` as an array (callers index within padded tables).
+#[inline(always)]
+fn block_of<const W: usize>(v: &[f32]) -> &[f32; W] {
+    v[..W]
+        .try_into()
+        .expect("a padded table holds whole blocks")
+}
+
+/// `acc += (qc + k)·m` over W lanes: one class's share of the relation bias.
+#[inline(always)]
+fn relation_fma<const F: bool, const W: usize>(
+    acc: &mut [f32; W],
+    qc: f32,
+    k: &[f32; W],
+    m: &[f32; W],
+) {
+    for t in 0..W {
+        acc[t] = fmadd::<F>(qc + k[t], m[t], acc[t]);
+    }
+}
+
+/// `Σ_u s[u]·blocks[u]` over W lanes, with four independent accumulators so consecutive
 /// multiply-adds do not wait on each other.
 #[inline(always)]
-fn weighted_blocks<const F: bool>(s: &[f32], blocks: &[[f32; 8]]) -> [f32; 8] {
-    let mut a = [[0f32; 8]; 4];
+fn weighted_blocks<const F: bool, const W: usize>(s: &[f32], blocks: &[[f32; W]]) -> [f32; W] {
+    let mut a = [[0f32; W]; 4];
     let (s4, b4) = (s.chunks_exact(4), blocks.chunks_exact(4));
     let (sr, br) = (s4.remainder(), b4.remainder());
     for (sv, bv) in s4.zip(b4) {
         for u in 0..4 {
-            axpy8::<F>(&mut a[u], sv[u], &bv[u]);
+            axpy::<F, W>(&mut a[u], sv[u], &bv[u]);
         }
     }
     for (&sv, bv) in sr.iter().zip(br) {
-        axpy8::<F>(&mut a[0], sv, bv);
+        axpy::<F, W>(&mut a[0], sv, bv);
     }
     std::array::from_fn(|t| (a[0][t] + a[1][t]) + (a[2][t] + a[3][t]))
 }
@@ -499,6 +701,102 @@ impl CustomOp1 for AttentionOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Deterministic values in [−1, 1).
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn attention_lane_widths_and_isas_agree() {
+        // 13 nodes and head width 24: neither is a multiple of 8 or 16, so every
+        // remainder path runs.
+        let (n, heads, dh, r) = (13, 2, 24, 4);
+        let dims = AttnDims {
+            joints: n,
+            heads,
+            head_dim: dh,
+            relations: r,
+        };
+        let width = 3 * heads * dh + 2 * heads * r;
+        let p = values(n * width, 7);
+        let classes = (0..n * n)
+            .map(|i| [(i % r) as u8, ((i / 3) % r) as u8])
+            .collect();
+        let rel = RelIndex::new(n, r, classes).unwrap();
+        let run = |f: fn(AttnDims, &RelIndex, &[f32], &mut [f32])| {
+            let mut out = vec![0f32; n * heads * dh];
+            f(dims, &rel, &p, &mut out);
+            out
+        };
+        let reference = run(attention_row::<false, 8>);
+        assert!(
+            reference.iter().any(|v| v.abs() > 1e-3),
+            "output is all zeros"
+        );
+        for (name, out) in [
+            ("portable, 16 lanes", run(attention_row::<false, 16>)),
+            ("fma, 16 lanes", run(attention_row::<true, 16>)),
+            ("this CPU's build", run(attention_row_isa)),
+        ] {
+            let diff = max_abs_diff(&reference, &out);
+            assert!(diff < 1e-5, "{name}: max abs diff {diff}");
+        }
+    }
+
+    #[test]
+    fn layer_norm_and_gelu_lane_widths_agree() {
+        let (rows, n) = (5, 40);
+        let x = values(rows * n, 3);
+        let (w, b) = (values(n, 4), values(n, 5));
+        let mut narrow = vec![0f32; x.len()];
+        let mut wide = vec![0f32; x.len()];
+        let mut chosen = vec![0f32; x.len()];
+        layer_norm_rows::<false, 8>(&x, &mut narrow, &w, &b, 1e-5);
+        layer_norm_rows::<true, 16>(&x, &mut wide, &w, &b, 1e-5);
+        layer_norm_block(&x, &mut chosen, &w, &b, 1e-5);
+        // Row 0 by hand.
+        let mean = x[..n].iter().sum::<f32>() / n as f32;
+        let var = x[..n].iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n as f32;
+        let hand: Vec<f32> = (0..n)
+            .map(|i| (x[i] - mean) / (var + 1e-5).sqrt() * w[i] + b[i])
+            .collect();
+        assert!(max_abs_diff(&hand, &narrow[..n]) < 1e-5);
+        assert!(max_abs_diff(&narrow, &wide) < 1e-5);
+        assert!(max_abs_diff(&narrow, &chosen) < 1e-5);
+
+        let mut g8 = x.clone();
+        let mut g16 = x.clone();
+        bias_gelu_rows::<false, 8>(&mut g8, &b);
+        bias_gelu(&mut g16, &b);
+        assert!(max_abs_diff(&g8, &g16) < 1e-5);
+        let exact = |v: f32| 0.5 * v * (1.0 + (0.797_884_6 * v * (1.0 + 0.044_715 * v * v)).tanh());
+        assert!((g8[1] - exact(x[1] + b[1])).abs() < 1e-5);
+    }
+
+    #[test]
+    fn serial_scopes_nest_and_restore() {
+        let outside = threads();
+        let inside = serial(|| (threads(), serial(threads), threads()));
+        assert_eq!(inside, (1, 1, 1));
+        assert_eq!(threads(), outside);
+    }
 
     #[test]
     fn fast_exp_and_gelu_match_libm() {

@@ -81,12 +81,7 @@ impl LayerNorm {
     /// Normalises `x` (any rank, contiguous) over its last dimension.
     pub fn forward(&self, x: &Tensor, ops: Ops) -> Result<Tensor, NetError> {
         match ops {
-            Ops::Fused => Ok(candle_nn::ops::layer_norm(
-                &x.contiguous()?,
-                &self.weight,
-                &self.bias,
-                self.eps,
-            )?),
+            Ops::Fused => super::fast::layer_norm(x, &self.weight, &self.bias, self.eps),
             Ops::Differentiable => {
                 let mean = x.mean_keepdim(D::Minus1)?;
                 let xc = x.broadcast_sub(&mean)?;

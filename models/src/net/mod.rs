@@ -28,6 +28,13 @@ pub use layers::Ops;
 pub use relations::{EdgeType, RigCondition};
 pub use weights::{LoadedModel, ModelCard};
 
+/// Runs `f` with the fused inference kernels on the calling thread only: no data-parallel
+/// shards of batch rows, no GEMM or element-wise work split across the pool. For callers
+/// that already run one forward per core on their own threads, and for tests.
+pub fn single_threaded<R>(f: impl FnOnce() -> R) -> R {
+    fast::serial(f)
+}
+
 use crate::diffusion::schedule::ScheduleError;
 
 /// Errors of the network layer.
