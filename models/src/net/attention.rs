@@ -185,16 +185,17 @@ impl Block {
             relations,
         };
         let o = fast::attention(&proj, rels.to_vec(), attn)?;
-        let h = fast::linear(&o, self.out.weight(), self.out.bias(), Some(h), false)?;
+        let h = self.out.forward_fused(&o, Some(h), false)?;
         let a2 = self.ln2.forward(&h, Ops::Fused)?;
-        let f = fast::linear(&a2, self.ff1.weight(), self.ff1.bias(), None, true)?;
-        fast::linear(&f, self.ff2.weight(), self.ff2.bias(), Some(&h), false)
+        let f = self.ff1.forward_fused(&a2, None, true)?;
+        self.ff2.forward_fused(&f, Some(&h), false)
     }
 
     /// The QKV weight extended with the relation projections folded in:
     /// `Qe = (a·Wqᵀ + bq)·Eq_blk = a·(Eq_blkᵀ·Wq)ᵀ + bq·Eq_blk` (same for keys), pre-scaled
     /// by 1/√dh. Cached for constant weights; rebuilt on every call when the weights are
-    /// training variables, so it can never go stale.
+    /// training variables, so it can never go stale. The weight comes back transposed,
+    /// `[d_in, 3d + 2·H·R]` contiguous, as [`fast::linear`] takes it.
     fn fused_projection(&self, eye: &Tensor, dims: Dims) -> Result<(Tensor, Tensor), NetError> {
         let (nh, dh) = (dims.heads, dims.head_dim);
         let d = nh * dh;
@@ -209,7 +210,10 @@ impl Block {
             ws.push(blk.t()?.matmul(&wk)?);
             bs.push(bk.unsqueeze(0)?.matmul(&blk)?.squeeze(0)?);
         }
-        Ok((Tensor::cat(&ws, 0)?, Tensor::cat(&bs, 0)?))
+        Ok((
+            Tensor::cat(&ws, 0)?.t()?.contiguous()?,
+            Tensor::cat(&bs, 0)?,
+        ))
     }
 }
 

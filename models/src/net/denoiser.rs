@@ -278,10 +278,17 @@ impl Denoiser {
         let (b, jmax) = self.check_inputs(rows, x_t, t)?;
         // Inside a shard fast::threads() is 1, so this splits once.
         let threads = fast::threads();
-        if ops == Ops::Fused && threads > 1 && b > 1 {
-            // A multiple of the thread count, so every core gets the same number of shards.
-            let rounds = (b * jmax).div_ceil(threads * shard_tokens());
-            return self.forward_sharded(rows, x_t, t, (rounds * threads).min(b));
+        if ops == Ops::Fused && threads > 1 {
+            if b > 1 {
+                // A multiple of the thread count, so every core gets the same number of shards.
+                let rounds = (b * jmax).div_ceil(threads * shard_tokens());
+                return self.forward_sharded(rows, x_t, t, (rounds * threads).min(b));
+            }
+            if jmax < shard_tokens() {
+                // One small pose: splitting its GEMMs across cores costs more in hand-offs
+                // than it saves (measured 2× slower than one thread at 50 nodes).
+                return fast::serial(|| self.forward_with(rows, x_t, t, ops));
+            }
         }
         let d = self.cfg.d_model;
         let ts: Vec<f32> = t.to_dtype(DType::F32)?.to_vec1()?;
@@ -356,9 +363,8 @@ impl Denoiser {
                     h = layer.forward_fused(&h, dims, &rels, &self.eye)?;
                 }
                 let h = self.final_ln.forward(&h, ops)?;
-                let (h1, h2) = (&self.head1, &self.head2);
-                let g = fast::linear(&h, h1.weight(), h1.bias(), None, true)?;
-                fast::linear(&g, h2.weight(), h2.bias(), None, false)?
+                let g = self.head1.forward_fused(&h, None, true)?;
+                self.head2.forward_fused(&g, None, false)?
             }
         };
         let f = f.reshape((b, jmax, 3))?;

@@ -214,10 +214,11 @@ fn fast_exp<const F: bool>(x: f32) -> f32 {
     p * f32::from_bits(bits)
 }
 
-/// `y = x·Wᵀ + b (+ residual)`, then GELU if asked. `x: [m, k]`, `W: [n, k]`, all contiguous.
+/// `y = x·Wᵀ + b (+ residual)`, then GELU if asked. `x: [m, k]`, `wt = Wᵀ: [k, n]`, all
+/// contiguous.
 pub(crate) fn linear(
     x: &Tensor,
-    w: &Tensor,
+    wt: &Tensor,
     b: &Tensor,
     residual: Option<&Tensor>,
     gelu: bool,
@@ -226,7 +227,7 @@ pub(crate) fn linear(
         bias: b.to_vec1()?,
         gelu,
     };
-    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let (x, w) = (x.contiguous()?, wt.contiguous()?);
     Ok(match residual {
         Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op)?,
         None => x.apply_op2_no_bwd(&w, &op)?,
@@ -248,9 +249,9 @@ impl LinearOp {
         residual: Option<&[f32]>,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (m, k) = xl.shape().dims2()?;
-        let (n, k2) = wl.shape().dims2()?;
+        let (k2, n) = wl.shape().dims2()?;
         if k != k2 || self.bias.len() != n {
-            candle_core::bail!("linear: x {m}×{k}, W {n}×{k2}, bias {}", self.bias.len());
+            candle_core::bail!("linear: x {m}×{k}, Wᵀ {k2}×{n}, bias {}", self.bias.len());
         }
         if residual.is_some() && self.gelu {
             candle_core::bail!("linear: GELU after a residual add is not supported");
@@ -281,8 +282,8 @@ impl LinearOp {
         } else {
             gemm::Parallelism::None
         };
-        // SAFETY: dst is m×n row-major; x is m×k row-major; W is n×k row-major, read as
-        // the k×n matrix Wᵀ (row stride 1, column stride k). All lengths were checked above.
+        // SAFETY: dst is m×n row-major; x is m×k row-major; Wᵀ is k×n row-major. All
+        // lengths were checked above.
         unsafe {
             gemm::gemm(
                 m,
@@ -296,8 +297,8 @@ impl LinearOp {
                 1,
                 k as isize,
                 w.as_ptr(),
-                k as isize,
                 1,
+                n as isize,
                 1.0,
                 1.0,
                 false,

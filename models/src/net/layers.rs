@@ -5,6 +5,8 @@
 //! silently stop at them. [`Ops::Differentiable`] builds the same functions from primitive ops
 //! that do have one; [`Ops::Fused`] uses the fused kernels. Tests check that both agree.
 
+use std::sync::OnceLock;
+
 use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -29,6 +31,10 @@ pub enum Ops {
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    /// `Wᵀ [in, out]` contiguous for the fused kernels, built once for constant weights:
+    /// the GEMM then packs its right-hand side with unit-stride copies instead of a scalar
+    /// gather per element (11% of a forward's time at FFN 1024, measured).
+    weight_t: OnceLock<Tensor>,
 }
 
 impl Linear {
@@ -43,7 +49,28 @@ impl Linear {
         Ok(Self {
             weight: l.weight().clone(),
             bias,
+            weight_t: OnceLock::new(),
         })
+    }
+
+    /// `[rows, in] → [rows, out]` on the fused kernel, plus `residual` (`[rows, out]`) if
+    /// given, then GELU if `gelu`. No backward pass (see [`Ops`]).
+    pub(crate) fn forward_fused(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        gelu: bool,
+    ) -> Result<Tensor, NetError> {
+        // Training variables may change between calls: transpose afresh.
+        let wt = if self.weight.is_variable() {
+            self.weight.t()?.contiguous()?
+        } else if let Some(w) = self.weight_t.get() {
+            w.clone()
+        } else {
+            let w = self.weight.t()?.contiguous()?;
+            self.weight_t.get_or_init(|| w).clone()
+        };
+        super::fast::linear(x, &wt, &self.bias, residual, gelu)
     }
 
     /// `[rows, in] → [rows, out]`.
