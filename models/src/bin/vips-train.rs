@@ -59,6 +59,12 @@ struct Args {
     /// Weight of the bone-length term (0 = plain x0 loss).
     #[arg(long, default_value_t = 5.0)]
     bone_weight: f32,
+    /// Probability per row of zeroing the whole mesh part of the node features.
+    #[arg(long, default_value_t = 0.1)]
+    mesh_dropout: f32,
+    /// Probability per row and feature dimension of zeroing it.
+    #[arg(long, default_value_t = 0.05)]
+    feature_dropout: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -79,6 +85,12 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    for (name, p) in [
+        ("--mesh-dropout", args.mesh_dropout),
+        ("--feature-dropout", args.feature_dropout),
+    ] {
+        anyhow::ensure!((0.0..=1.0).contains(&p), "{name} {p} is not a probability in [0, 1]");
+    }
     // candle's CPU kernels size their pool from RAYON_NUM_THREADS; set it before any kernel
     // runs so the run uses exactly the cores asked for.
     // SAFETY: set before any other thread starts.
@@ -111,6 +123,8 @@ fn main() -> anyhow::Result<()> {
         batch: args.batch,
         seed: args.seed,
         include_dev: args.include_dev,
+        mesh_dropout: args.mesh_dropout,
+        feature_dropout: args.feature_dropout,
         ..TrainConfig::default()
     };
     cfg.model.d_model = args.d;
