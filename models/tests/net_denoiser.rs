@@ -398,3 +398,18 @@ fn seeded_init_is_reproducible_and_types_are_thread_safe() {
     assert_eq!(out(&a), out(&b));
     assert!(max_abs_diff(&out(&a), &out(&c)) > 1e-4);
 }
+
+#[test]
+fn on_one_thread_confines_rayon_work_to_one_thread() {
+    let (pool, name, sum) = models::net::on_one_thread(|| {
+        use rayon::prelude::*;
+        (
+            rayon::current_num_threads(),
+            std::thread::current().name().map(String::from),
+            (0..1000u64).into_par_iter().sum::<u64>(),
+        )
+    });
+    assert_eq!(pool, 1);
+    assert_eq!(name.as_deref(), Some("vips-one-thread"));
+    assert_eq!(sum, 499_500);
+}

@@ -89,7 +89,10 @@ fn main() -> anyhow::Result<()> {
         ("--mesh-dropout", args.mesh_dropout),
         ("--feature-dropout", args.feature_dropout),
     ] {
-        anyhow::ensure!((0.0..=1.0).contains(&p), "{name} {p} is not a probability in [0, 1]");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&p),
+            "{name} {p} is not a probability in [0, 1]"
+        );
     }
     // candle's CPU kernels size their pool from RAYON_NUM_THREADS; set it before any kernel
     // runs so the run uses exactly the cores asked for.

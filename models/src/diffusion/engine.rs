@@ -364,6 +364,31 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
     Ok((x, t, rows, jmax))
 }
 
+/// Below this many guided tokens (rows × Jmax) the differentiable forward and backward of a
+/// guided step run on one thread ([`crate::net::on_one_thread`]).
+const GUIDE_ONE_THREAD_TOKENS: usize = 512;
+
+/// The network's x̂0 at `x` and the gradient of the guidance energy through it, both
+/// flattened `[B, Jmax, 3]`.
+fn energy_gradient(
+    model: &Denoiser,
+    rows: &[&PreparedRig],
+    x: &Tensor,
+    t: &Tensor,
+    grow: &[GuidedRow],
+    jmax: usize,
+) -> Result<(Vec<f32>, Vec<f32>), DiffusionError> {
+    let var = Var::from_tensor(x)?;
+    let x0 = model.forward_with(rows, var.as_tensor(), t, Ops::Differentiable)?;
+    let energy = batch_energy(&x0, grow, jmax, x.device())?;
+    let grads = energy.backward()?;
+    let grad: Vec<f32> = match grads.get(var.as_tensor()) {
+        Some(g) => g.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
+        None => vec![0.0; x.elem_count()],
+    };
+    Ok((x0.detach().flatten_all()?.to_vec1()?, grad))
+}
+
 /// The guided inputs P̂ᵗ of the jobs `guided` (indices into `jobs`), one vector each.
 fn guide(
     model: &Denoiser,
@@ -373,9 +398,6 @@ fn guide(
     let gjobs: Vec<&Job> = guided.iter().map(|&i| &*jobs[i]).collect();
     let inputs: Vec<&[f32]> = gjobs.iter().map(|j| j.x.as_slice()).collect();
     let (x, t, rows, jmax) = assemble(&gjobs, &inputs)?;
-    let device = x.device().clone();
-    let var = Var::from_tensor(&x)?;
-    let x0 = model.forward_with(&rows, var.as_tensor(), &t, Ops::Differentiable)?;
     let mut grow = Vec::with_capacity(rows.len());
     for job in &gjobs {
         let guidance = job
@@ -389,13 +411,15 @@ fn guide(
             });
         }
     }
-    let energy = batch_energy(&x0, &grow, jmax, &device)?;
-    let grads = energy.backward()?;
-    let grad: Vec<f32> = match grads.get(var.as_tensor()) {
-        Some(g) => g.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?,
-        None => vec![0.0; x.elem_count()],
+    let gradient = || energy_gradient(model, &rows, &x, &t, &grow, jmax);
+    // A few guided poses make small tensors, whose products candle would split across the
+    // cores; the hand-offs then cost more than the work (an edit of one 22-node pose took
+    // 177 ms on two threads, 140 ms on one). Larger guided batches keep the pool.
+    let (x0, grad) = if rows.len() * jmax < GUIDE_ONE_THREAD_TOKENS {
+        crate::net::on_one_thread(gradient)?
+    } else {
+        gradient()?
     };
-    let x0: Vec<f32> = x0.detach().flatten_all()?.to_vec1()?;
 
     let mut out = Vec::with_capacity(gjobs.len());
     let mut row0 = 0;

@@ -105,12 +105,14 @@ pub(crate) fn serial<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Threads a kernel may use: 1 inside [`serial`], else candle's compute thread count.
+/// Threads a kernel may use: 1 inside [`serial`], else candle's compute thread count, read
+/// once (candle re-resolves it from the environment, or /proc/cpuinfo, on every call).
 pub(crate) fn threads() -> usize {
+    static POOL: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     if SERIAL.get() {
         1
     } else {
-        candle_core::utils::get_num_threads()
+        *POOL.get_or_init(candle_core::utils::get_num_threads)
     }
 }
 

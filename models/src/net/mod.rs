@@ -28,6 +28,30 @@ pub use layers::Ops;
 pub use relations::{EdgeType, RigCondition};
 pub use weights::{LoadedModel, ModelCard};
 
+/// The compute threads the kernels use: `RAYON_NUM_THREADS`, else the physical cores.
+pub fn compute_threads() -> usize {
+    fast::threads()
+}
+
+/// Runs `f` on a dedicated one-thread rayon pool (with [`single_threaded`] set there), so
+/// that every rayon-parallel kernel inside it, candle's split matrix products included, stays
+/// on that one thread. For small differentiable work, where cross-core hand-offs cost more than
+/// they save. Runs `f` on the calling thread if the pool cannot be created.
+pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    let pool = POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|_| "vips-one-thread".into())
+            .build()
+            .ok()
+    });
+    match pool {
+        Some(p) => p.install(|| fast::serial(f)),
+        None => fast::serial(f),
+    }
+}
+
 /// Runs `f` with the fused inference kernels on the calling thread only: no data-parallel
 /// shards of batch rows, no GEMM or element-wise work split across the pool. For callers
 /// that already run one forward per core on their own threads, and for tests.

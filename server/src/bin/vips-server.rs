@@ -3,9 +3,33 @@
 use clap::Parser;
 use server::config::Config;
 
-#[tokio::main]
-async fn main() -> std::process::ExitCode {
+fn main() -> std::process::ExitCode {
     let config = Config::parse();
+    pin_compute_threads();
+    match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt.block_on(serve(config)),
+        Err(e) => {
+            eprintln!("vips-server: cannot start the async runtime: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// candle resolves its compute thread count on every matrix product and, when
+/// `RAYON_NUM_THREADS` is unset, re-reads /proc/cpuinfo each time: ~10 % of a guided
+/// ProjectEdit step in a profile. Resolve it once, before any other thread exists.
+fn pin_compute_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = models::net::compute_threads();
+        // SAFETY: called at the top of main, before the runtime or any other thread starts.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+    }
+}
+
+async fn serve(config: Config) -> std::process::ExitCode {
     server::logging::init(config.log_format);
     let handle = match server::run::start(config).await {
         Ok(h) => h,
