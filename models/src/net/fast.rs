@@ -755,6 +755,7 @@ mod tests {
         );
         for (name, out) in [
             ("portable, 16 lanes", run(attention_row::<false, 16>)),
+            ("fma, 8 lanes", run(attention_row::<true, 8>)),
             ("fma, 16 lanes", run(attention_row::<true, 16>)),
             ("this CPU's build", run(attention_row_isa)),
         ] {
