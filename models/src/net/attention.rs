@@ -143,7 +143,9 @@ impl Block {
         let h = (h + self.out.forward(&o)?)?;
 
         let a2 = self.ln2.forward(&h, ops)?;
-        let f = self.ff2.forward(&self.ff1.forward(&a2)?.gelu()?)?;
+        let f = self
+            .ff2
+            .forward(&fast::gelu_differentiable(&self.ff1.forward(&a2)?)?)?;
         Ok((h + f)?)
     }
 }

@@ -355,7 +355,8 @@ impl Denoiser {
                     h = layer.forward(&h, dims, &tables, key_mask.as_ref(), &self.eye, ops)?;
                 }
                 let h = self.final_ln.forward(&h, ops)?;
-                self.head2.forward(&self.head1.forward(&h)?.gelu()?)?
+                let g = fast::gelu_differentiable(&self.head1.forward(&h)?)?;
+                self.head2.forward(&g)?
             }
             Ops::Fused => {
                 let rels: Vec<Arc<RelIndex>> = rows.iter().map(|r| r.rel_index.clone()).collect();

@@ -492,6 +492,81 @@ isa_kernel!(
     fn bias_gelu(v: &mut [f32], bias: &[f32]) => bias_gelu_rows
 );
 
+/// GELU (tanh form, [`gelu`]) with a backward pass, for the differentiable path (training
+/// and guided sampling). candle's own `gelu` evaluates libm `tanhf` forward and again, with
+/// `powf`, backward: about a fifth of a guided step's time in a profile.
+pub(crate) fn gelu_differentiable(x: &Tensor) -> Result<Tensor, NetError> {
+    Ok(x.contiguous()?.apply_op1(GeluOp)?)
+}
+
+struct GeluOp;
+
+/// The derivative of [`gelu`]: with `s = σ(2u)`, `g = x·s` and
+/// `g' = s + x·s·(1 − s)·2·du/dx`, `du/dx = √(2/π)·(1 + 3·0.044715·x²)`.
+#[inline(always)]
+fn gelu_grad<const F: bool>(x: f32) -> f32 {
+    const K2: f32 = 2.0 * 0.797_884_6;
+    let u2 = K2 * x * fmadd::<F>(0.044_715 * x, x, 1.0);
+    let s = 1.0 / (1.0 + fast_exp::<F>(-u2));
+    let du2 = K2 * fmadd::<F>(3.0 * 0.044_715 * x, x, 1.0);
+    fmadd::<F>(x * s * (1.0 - s), du2, s)
+}
+
+#[inline(always)]
+fn gelu_rows<const F: bool, const W: usize>(v: &mut [f32], grad: bool) {
+    if grad {
+        v.iter_mut().for_each(|x| *x = gelu_grad::<F>(*x));
+    } else {
+        v.iter_mut().for_each(|x| *x = gelu::<F>(*x));
+    }
+}
+
+isa_kernel!(
+    /// [`gelu_rows`] built for this CPU: `v ← GELU(v)`, or `v ← GELU'(v)` with `grad`.
+    fn gelu_in_place(v: &mut [f32], grad: bool) => gelu_rows
+);
+
+/// `GELU'(x)`, element-wise (no backward of its own: second derivatives are not needed).
+struct GeluGradOp;
+
+fn map_gelu(s: &CpuStorage, l: &Layout, grad: bool) -> candle_core::Result<(CpuStorage, Shape)> {
+    let mut v = slice(s, l, "gelu input")?.to_vec();
+    if v.len() >= PAR_MIN && threads() > 1 {
+        v.par_chunks_mut(PAR_MIN / 4)
+            .for_each(|c| gelu_in_place(c, grad));
+    } else {
+        gelu_in_place(&mut v, grad);
+    }
+    Ok((CpuStorage::F32(v), l.shape().clone()))
+}
+
+impl CustomOp1 for GeluOp {
+    fn name(&self) -> &'static str {
+        "vips-gelu"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        map_gelu(s, l, false)
+    }
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let d = arg.contiguous()?.apply_op1_no_bwd(&GeluGradOp)?;
+        Ok(Some(grad_res.mul(&d)?))
+    }
+}
+
+impl CustomOp1 for GeluGradOp {
+    fn name(&self) -> &'static str {
+        "vips-gelu-grad"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        map_gelu(s, l, true)
+    }
+}
+
 /// `acc += s · x` over W lanes (one vector register).
 #[inline(always)]
 fn axpy<const F: bool, const W: usize>(acc: &mut [f32; W], s: f32, x: &[f32; W]) {
@@ -792,6 +867,46 @@ mod tests {
         assert!(max_abs_diff(&g8, &g16) < 1e-5);
         let exact = |v: f32| 0.5 * v * (1.0 + (0.797_884_6 * v * (1.0 + 0.044_715 * v * v)).tanh());
         assert!((g8[1] - exact(x[1] + b[1])).abs() < 1e-5);
+    }
+
+    #[test]
+    fn differentiable_gelu_matches_candle_forward_and_backward() {
+        use candle_core::{Device, Var};
+        let x = values(3000, 11)
+            .iter()
+            .map(|v| v * 6.0)
+            .collect::<Vec<f32>>();
+        let var = Var::from_vec(x.clone(), (30, 100), &Device::Cpu).unwrap();
+        let w = Tensor::from_vec(values(3000, 12), (30, 100), &Device::Cpu).unwrap();
+        let grad_of = |y: Tensor| -> (Vec<f32>, Vec<f32>) {
+            let loss = (&y * &w).unwrap().sum_all().unwrap();
+            let g = loss.backward().unwrap();
+            let gx = g.get(var.as_tensor()).expect("x gets a gradient");
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (flat(&y), flat(gx))
+        };
+        let (ours, ours_g) = grad_of(gelu_differentiable(var.as_tensor()).unwrap());
+        let (theirs, theirs_g) = grad_of(var.as_tensor().gelu().unwrap());
+        assert!(
+            ours_g.iter().any(|g| g.abs() > 0.1),
+            "gradient is all zeros"
+        );
+        let (df, dg) = (
+            max_abs_diff(&ours, &theirs),
+            max_abs_diff(&ours_g, &theirs_g),
+        );
+        assert!(df < 1e-5, "forward differs by {df}");
+        assert!(dg < 1e-4, "gradient differs by {dg}");
+        // And against a central difference of our own forward.
+        for &x0 in &[-3.0f32, -0.7, 0.0, 0.4, 2.5] {
+            let h = 1e-2;
+            let fd = (gelu::<false>(x0 + h) - gelu::<false>(x0 - h)) / (2.0 * h);
+            let g = gelu_grad::<false>(x0);
+            assert!(
+                (fd - g).abs() < 1e-3,
+                "GELU'({x0}) = {g}, central difference {fd}"
+            );
+        }
     }
 
     #[test]
