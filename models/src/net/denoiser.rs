@@ -20,12 +20,16 @@ use crate::diffusion::Schedule;
 /// `VIPS_SHARD_TOKENS` overrides it (for benchmarks).
 const SHARD_TOKENS: usize = 512;
 
+/// [`SHARD_TOKENS`] or its override, read once (it is consulted on every forward).
 fn shard_tokens() -> usize {
-    std::env::var("VIPS_SHARD_TOKENS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .filter(|&v| v > 0)
-        .unwrap_or(SHARD_TOKENS)
+    static TOKENS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *TOKENS.get_or_init(|| {
+        std::env::var("VIPS_SHARD_TOKENS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|&v| v > 0)
+            .unwrap_or(SHARD_TOKENS)
+    })
 }
 
 /// Additive logit for padded keys: far below any real logit, yet finite so that a fully
