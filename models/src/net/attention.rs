@@ -22,7 +22,7 @@ use std::sync::{Arc, OnceLock};
 
 use super::NetError;
 use super::fast::{self, AttnDims, RelIndex};
-use super::layers::{LayerNorm, Linear, Ops, softmax};
+use super::layers::{LayerNorm, Linear, Ops, built_once, softmax};
 
 /// The relation one-hot tables of a batch, in the layout the bias products need.
 pub(crate) enum RelTables {
@@ -168,16 +168,9 @@ impl Block {
             relations,
             ..
         } = dims;
-        // Variables (training) may change between calls: rebuild. Constants: build once.
         let trained = [self.qkv.weight(), self.qkv.bias(), &self.rel_q, &self.rel_k];
-        let (w, b) = if trained.iter().any(|t| t.is_variable()) {
-            self.fused_projection(eye, dims)?
-        } else if let Some(wb) = self.fused.get() {
-            wb.clone()
-        } else {
-            let wb = self.fused_projection(eye, dims)?;
-            self.fused.get_or_init(|| wb).clone()
-        };
+        let variable = trained.iter().any(|t| t.is_variable());
+        let (w, b) = built_once(&self.fused, variable, || self.fused_projection(eye, dims))?;
         let a = self.ln1.forward(h, Ops::Fused)?;
         let proj = fast::linear(&a, &w, &b, None, false)?;
         let attn = AttnDims {
@@ -195,8 +188,8 @@ impl Block {
 
     /// The QKV weight extended with the relation projections folded in:
     /// `Qe = (a·Wqᵀ + bq)·Eq_blk = a·(Eq_blkᵀ·Wq)ᵀ + bq·Eq_blk` (same for keys), pre-scaled
-    /// by 1/√dh. Cached for constant weights; rebuilt on every call when the weights are
-    /// training variables, so it can never go stale. The weight comes back transposed,
+    /// by 1/√dh. The caller caches it for constant weights ([`built_once`]). The weight comes
+    /// back transposed,
     /// `[d_in, 3d + 2·H·R]` contiguous, as [`fast::linear`] takes it.
     fn fused_projection(&self, eye: &Tensor, dims: Dims) -> Result<(Tensor, Tensor), NetError> {
         let (nh, dh) = (dims.heads, dims.head_dim);

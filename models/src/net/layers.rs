@@ -19,7 +19,8 @@ pub enum Ops {
     /// sampling (gradients through the network).
     #[default]
     Differentiable,
-    /// candle's fused CPU kernels: faster, but gradients do not pass through them.
+    /// The fused inference kernels of `net::fast` (and candle's fused softmax): faster, but
+    /// gradients do not pass through them.
     Fused,
 }
 
@@ -61,15 +62,9 @@ impl Linear {
         residual: Option<&Tensor>,
         gelu: bool,
     ) -> Result<Tensor, NetError> {
-        // Training variables may change between calls: transpose afresh.
-        let wt = if self.weight.is_variable() {
-            self.weight.t()?.contiguous()?
-        } else if let Some(w) = self.weight_t.get() {
-            w.clone()
-        } else {
-            let w = self.weight.t()?.contiguous()?;
-            self.weight_t.get_or_init(|| w).clone()
-        };
+        let wt = built_once(&self.weight_t, self.weight.is_variable(), || {
+            Ok(self.weight.t()?.contiguous()?)
+        })?;
         super::fast::linear(x, &wt, &self.bias, residual, gelu)
     }
 
@@ -87,6 +82,24 @@ impl Linear {
     pub fn bias(&self) -> &Tensor {
         &self.bias
     }
+}
+
+/// A value derived from weights, cached in `cache` when the weights are constants (loaded
+/// models) and rebuilt on every call when they are training variables, which may change
+/// between calls, so the cache can never go stale.
+pub(crate) fn built_once<T: Clone>(
+    cache: &OnceLock<T>,
+    variable: bool,
+    build: impl FnOnce() -> Result<T, NetError>,
+) -> Result<T, NetError> {
+    if variable {
+        return build();
+    }
+    if let Some(v) = cache.get() {
+        return Ok(v.clone());
+    }
+    let v = build()?;
+    Ok(cache.get_or_init(|| v).clone())
 }
 
 /// Layer norm over the last dimension with learned scale and shift.

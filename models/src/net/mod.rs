@@ -28,7 +28,8 @@ pub use layers::Ops;
 pub use relations::{EdgeType, RigCondition};
 pub use weights::{LoadedModel, ModelCard};
 
-/// The compute threads the kernels use: `RAYON_NUM_THREADS`, else the physical cores.
+/// The compute threads the kernels use: `RAYON_NUM_THREADS`, else the physical cores, as read
+/// on first use (1 inside [`single_threaded`] or [`on_one_thread`]).
 pub fn compute_threads() -> usize {
     fast::threads()
 }
