@@ -3,7 +3,7 @@
 
 use models::eval::linalg::{matmul, psd_sqrt, sym_eigen, sym_eigenvalues, transpose};
 use models::eval::{
-    EvalError, EvalRow, RigScores, bone_length_error, edit_error, fsd, geometric_mean,
+    EvalError, EvalRow, RigScores, bone_length_error, edit_error, fsd, fsd_parts, geometric_mean,
     markdown_table, mpjpe, o_nn, precision_recall,
 };
 use rand::{Rng, SeedableRng};
@@ -429,6 +429,24 @@ fn geometric_mean_values_and_errors() {
     ));
 }
 
+#[test]
+fn fsd_parts_separate_a_mean_shift_from_a_spread_mismatch() {
+    let gt = gaussian_set(2000, &[0.0; 6], 1.0, 21);
+    let shifted = fsd_parts(&gaussian_set(2000, &[0.5; 6], 1.0, 22), &gt).unwrap();
+    assert!((shifted.mean_term - 6.0 * 0.25).abs() < 0.2, "{shifted:?}");
+    assert!((shifted.spread() - 1.0).abs() < 0.1, "{shifted:?}");
+    let shrunk = fsd_parts(&gaussian_set(2000, &[0.0; 6], 0.5, 23), &gt).unwrap();
+    assert!(shrunk.mean_term < 0.05, "{shrunk:?}");
+    assert!((shrunk.spread() - 0.25).abs() < 0.05, "{shrunk:?}");
+    // The parts add up to the distance.
+    let d = fsd(&gaussian_set(2000, &[0.0; 6], 0.5, 23), &gt).unwrap();
+    assert!((shrunk.total() - d).abs() < 1e-12);
+    // Two identical constant sets: spread 1, distance 0.
+    let flat = vec![vec![1.0f32; 3]; 5];
+    let same = fsd_parts(&flat, &flat).unwrap();
+    assert_eq!((same.spread(), same.total()), (1.0, 0.0));
+}
+
 fn row(rig: &str, method: &str, fsd: f64, extra: Vec<(String, f64)>) -> EvalRow {
     EvalRow {
         rig: rig.into(),
@@ -436,6 +454,8 @@ fn row(rig: &str, method: &str, fsd: f64, extra: Vec<(String, f64)>) -> EvalRow 
         method: method.into(),
         scores: RigScores {
             fsd,
+            fsd_mean: 0.25 * fsd,
+            spread: 0.8,
             precision: 0.75,
             recall: 0.5,
             o_nn: 0.9,
@@ -475,21 +495,23 @@ fn markdown_table_computes_fsd_ratios_and_means() {
     let a = cells_of(&table, &["a", "fam-a", "model"]);
     assert_eq!(a[3], "1.0000");
     assert_eq!(a[4], "0.5000");
-    assert_eq!(a[5], "0.750");
-    assert_eq!(a[8], "2.00");
-    assert_eq!(a[9], "0.2000");
+    assert_eq!(a[5], "0.2500", "FSD mean part");
+    assert_eq!(a[6], "0.8000", "spread");
+    assert_eq!(a[7], "0.750");
+    assert_eq!(a[10], "2.00");
+    assert_eq!(a[11], "0.2000");
     let b = cells_of(&table, &["b", "fam-b", "model"]);
     assert_eq!(b[4], "0.1250");
     let c = cells_of(&table, &["c", "fam-c", "model"]);
     assert_eq!(c[4], "—");
-    assert_eq!(c[9], "—");
+    assert_eq!(c[11], "—");
     // Gaussian's own ratio on rig a is 4 / 2.
     assert_eq!(cells_of(&table, &["a", "fam-a", "gaussian"])[4], "2.0000");
     // Mean row: 3 rigs, mean FSD 2/3, geometric mean of (0.5, 0.125) = 0.25, mean extra 0.3.
     let mean = cells_of(&table, &["model", "3"]);
     assert_eq!(mean[2], "0.6667");
     assert_eq!(mean[3], "0.2500");
-    assert_eq!(mean[8], "0.3000");
+    assert_eq!(mean[10], "0.3000");
     let rr = cells_of(&table, &["random-rotations", "2"]);
     // (2/2 = 1) and (8/4 = 2): geometric mean √2.
     assert_eq!(rr[3], "1.4142");

@@ -59,12 +59,20 @@ struct Args {
     /// Weight of the bone-length term (0 = plain x0 loss).
     #[arg(long, default_value_t = 5.0)]
     bone_weight: f32,
+    /// Cap on the x0 loss weight 1/c_out² (EDM weighting; higher trains the low noise levels
+    /// harder).
+    #[arg(long, default_value_t = 25.0)]
+    weight_cap: f32,
     /// Probability per row of zeroing the whole mesh part of the node features.
     #[arg(long, default_value_t = 0.1)]
     mesh_dropout: f32,
     /// Probability per row and feature dimension of zeroing it.
     #[arg(long, default_value_t = 0.05)]
     feature_dropout: f32,
+    /// Probability per row of new random limb proportions (bones rescaled, rotations kept; the
+    /// row loses its mesh features).
+    #[arg(long, default_value_t = 0.0)]
+    proportions: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -88,6 +96,7 @@ fn main() -> anyhow::Result<()> {
     for (name, p) in [
         ("--mesh-dropout", args.mesh_dropout),
         ("--feature-dropout", args.feature_dropout),
+        ("--proportions", args.proportions),
     ] {
         anyhow::ensure!(
             (0.0..=1.0).contains(&p),
@@ -138,6 +147,13 @@ fn main() -> anyhow::Result<()> {
     cfg.optim.warmup = args.warmup;
     cfg.optim.lr = args.lr;
     cfg.bone_weight = args.bone_weight;
+    cfg.augment.proportions = args.proportions;
+    anyhow::ensure!(
+        args.weight_cap.is_finite() && args.weight_cap >= 1.0,
+        "--weight-cap {} must be a finite number ≥ 1",
+        args.weight_cap
+    );
+    cfg.weight_cap = args.weight_cap;
     let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
     trainer.run(args.budget_min * 60.0)?;
     let notes = format!(

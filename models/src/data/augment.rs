@@ -1,6 +1,7 @@
 //! Training augmentations on one (rig, frame) sample: a random yaw about +Y, AnyTop-style
 //! topology changes (drop some end effectors; insert a mid-joint into a single-child bone),
-//! done before features are computed so the skeleton descriptors follow the new topology.
+//! and random limb proportions (every bone rescaled, rotations kept), done before features are
+//! computed so the skeleton descriptors follow the new skeleton.
 
 use glam::{Quat, Vec3};
 use rand::Rng;
@@ -32,6 +33,12 @@ pub struct AugmentOptions {
     pub drop_leaf_share: f32,
     /// Probability that a sample gets a mid-joint inserted into a single-child bone.
     pub insert_mid: f32,
+    /// Probability that a sample gets new limb proportions ([`rescale_bones`]). Its mesh
+    /// features no longer describe the skeleton then, so the sample loses them.
+    pub proportions: f32,
+    /// Spread of the proportion factors: each bone's log-scale is the sum of a per-limb and a
+    /// per-bone normal term with this standard deviation.
+    pub proportion_sigma: f32,
 }
 
 impl Default for AugmentOptions {
@@ -41,6 +48,8 @@ impl Default for AugmentOptions {
             drop_leaves: 0.25,
             drop_leaf_share: 0.25,
             insert_mid: 0.25,
+            proportions: 0.0,
+            proportion_sigma: 0.2,
         }
     }
 }
@@ -127,6 +136,81 @@ pub fn insert_mid_joint(sample: &mut Sample, child: usize) {
     }
 }
 
+/// Gives the skeleton new proportions: the bone into node `j` is scaled by `scales[j]`, in
+/// the rest pose and in the frame alike, so every bone keeps its posed direction (its rotation)
+/// and the frame's bone lengths change by the same factor as the rest's. Roots keep their
+/// positions and offsets.
+///
+/// The result is put back into the normalised frame: shifted vertically so the lowest rest
+/// joint keeps its height (feet stay on the floor), then scaled about the origin so the rest
+/// joints' bounding-box diagonal is unchanged. `scales` must hold one positive factor per node;
+/// anything else leaves the sample untouched.
+pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
+    let n = sample.rest.len();
+    if scales.len() != n || scales.iter().any(|s| !(s.is_finite() && *s > 0.0)) || n == 0 {
+        return;
+    }
+    let posed: Vec<Vec3> = sample
+        .rest
+        .iter()
+        .zip(&sample.offsets)
+        .map(|(r, o)| *r + *o)
+        .collect();
+    let mut rest = sample.rest.clone();
+    let mut pose = posed.clone();
+    // Parents come before their children, so one pass in index order sees each parent's new
+    // position before its children.
+    for j in 0..n {
+        if let Some(p) = sample.parents[j].filter(|&p| p < j) {
+            rest[j] = rest[p] + (sample.rest[j] - sample.rest[p]) * scales[j];
+            pose[j] = pose[p] + (posed[j] - posed[p]) * scales[j];
+        }
+    }
+    let min_y = |v: &[Vec3]| v.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+    let diagonal = |v: &[Vec3]| {
+        let lo = v.iter().fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
+        let hi = v
+            .iter()
+            .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
+        (hi - lo).length()
+    };
+    let lift = Vec3::new(0.0, min_y(&sample.rest) - min_y(&rest), 0.0);
+    let (before, after) = (diagonal(&sample.rest), diagonal(&rest));
+    let k = if after > 1e-6 { before / after } else { 1.0 };
+    for j in 0..n {
+        let r = (rest[j] + lift) * k;
+        sample.offsets[j] = (pose[j] + lift) * k - r;
+        sample.rest[j] = r;
+    }
+}
+
+/// Random proportion factors for [`rescale_bones`]: `exp(σ·(u_limb + u_bone))` with standard
+/// normal `u`, where a limb starts at every child of a root or of a branching node, so a whole
+/// leg or tail tends to grow or shrink together.
+pub fn proportion_scales(parents: &[Option<usize>], sigma: f32, rng: &mut impl Rng) -> Vec<f32> {
+    let n = parents.len();
+    let mut children = vec![0usize; n];
+    for p in parents.iter().flatten() {
+        if *p < n {
+            children[*p] += 1;
+        }
+    }
+    let mut normal = || {
+        let x: f32 = rng.sample(rand_distr::StandardNormal);
+        x
+    };
+    let mut limb = vec![0f32; n];
+    let mut scales = vec![1f32; n];
+    for j in 0..n {
+        limb[j] = match parents[j].filter(|&p| p < j) {
+            Some(p) if parents[p].is_some() && children[p] == 1 => limb[p],
+            _ => normal(),
+        };
+        scales[j] = (sigma * (limb[j] + normal())).exp();
+    }
+    scales
+}
+
 /// Applies the random augmentations of `opts` to `sample` and returns the yaw it applied (the
 /// caller rotates anything else that depends on direction).
 pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -> f32 {
@@ -168,6 +252,11 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
             let c = candidates[rng.random_range(0..candidates.len())];
             insert_mid_joint(sample, c);
         }
+    }
+    if rng.random::<f32>() < opts.proportions {
+        let scales = proportion_scales(&sample.parents, opts.proportion_sigma, rng);
+        rescale_bones(sample, &scales);
+        sample.mesh = None;
     }
     let yaw = if opts.yaw {
         rng.random_range(0.0..std::f32::consts::TAU)
@@ -217,6 +306,59 @@ mod tests {
         assert_eq!(s.parents, vec![None, Some(0), Some(0)]);
         assert_eq!(s.rest[2], Vec3::X);
         assert_eq!(s.mesh.as_ref().unwrap().len(), 3);
+    }
+
+    #[test]
+    fn rescaled_bones_keep_rotations_and_the_normalised_frame() {
+        let mut s = chain();
+        let before = s.clone();
+        rescale_bones(&mut s, &[1.0, 2.0, 0.5, 3.0]);
+        let k = s.rest[2].distance(s.rest[1]) / (0.5 * before.rest[2].distance(before.rest[1]));
+        let posed = |x: &Sample, i: usize| x.rest[i] + x.offsets[i];
+        for (j, f) in [(1usize, 2.0f32), (2, 0.5), (3, 3.0)] {
+            let p = before.parents[j].unwrap();
+            let old = posed(&before, j) - posed(&before, p);
+            let new = posed(&s, j) - posed(&s, p);
+            assert!(
+                (new.length() - old.length() * f * k).abs() < 1e-5,
+                "bone {j}"
+            );
+            assert!(
+                new.normalize().dot(old.normalize()) > 0.9999,
+                "bone {j} turned"
+            );
+        }
+        let diag = |v: &[Vec3]| {
+            let lo = v.iter().fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
+            let hi = v
+                .iter()
+                .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
+            (hi - lo).length()
+        };
+        assert!((diag(&s.rest) - diag(&before.rest)).abs() < 1e-5);
+        let min_y = |v: &[Vec3]| v.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+        assert!((min_y(&s.rest) - min_y(&before.rest)).abs() < 1e-6);
+        // Bad factors leave the sample alone.
+        let mut t = chain();
+        rescale_bones(&mut t, &[1.0, -1.0, 1.0, 1.0]);
+        assert_eq!(t, chain());
+    }
+
+    #[test]
+    fn proportion_scales_share_a_limb_factor() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // 0 → 1 → 2 is one limb; 0 → 3 another.
+        let parents = [None, Some(0), Some(1), Some(0)];
+        let mut same_limb = 0f32;
+        let mut other_limb = 0f32;
+        for _ in 0..2000 {
+            let s = proportion_scales(&parents, 0.2, &mut rng);
+            assert!(s.iter().all(|x| *x > 0.0 && x.is_finite()));
+            same_limb += s[1].ln() * s[2].ln();
+            other_limb += s[1].ln() * s[3].ln();
+        }
+        assert!(same_limb / 2000.0 > 0.02, "bones of one limb co-vary");
+        assert!((other_limb / 2000.0).abs() < 0.01, "limbs are independent");
     }
 
     #[test]

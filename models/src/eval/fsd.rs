@@ -20,6 +20,46 @@ use super::{EvalError, MAX_FSD_SET, check};
 /// Errors if either set has fewer than 2 vectors or more than [`MAX_FSD_SET`], if the
 /// dimensions differ or exceed [`super::MAX_DIM`], or if a value is not finite.
 pub fn fsd(generated: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<f64, EvalError> {
+    Ok(fsd_parts(generated, gt)?.total())
+}
+
+/// The terms of the Fréchet distance, which say *why* two sets differ: a mean shift
+/// (`mean_term`), a spread mismatch (`trace_generated` against `trace_gt`) or misaligned
+/// covariances (a small `cross` against the traces).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FsdParts {
+    /// `‖μ₁ − μ₂‖²`.
+    pub mean_term: f64,
+    /// `tr Σ₁` of the generated set: its total variance.
+    pub trace_generated: f64,
+    /// `tr Σ₂` of the ground truth.
+    pub trace_gt: f64,
+    /// `tr (Σ₁^½ Σ₂ Σ₁^½)^½`.
+    pub cross: f64,
+}
+
+impl FsdParts {
+    /// The Fréchet distance these terms make, clamped at 0 against rounding.
+    pub fn total(&self) -> f64 {
+        (self.mean_term + self.trace_generated + self.trace_gt - 2.0 * self.cross).max(0.0)
+    }
+
+    /// `tr Σ₁ / tr Σ₂`: 1 when the generated set varies as much as the ground truth, below 1
+    /// when it is under-dispersed. Infinite for a constant ground truth against a varied set,
+    /// 1 when both are constant.
+    pub fn spread(&self) -> f64 {
+        if self.trace_gt > 0.0 {
+            self.trace_generated / self.trace_gt
+        } else if self.trace_generated > 0.0 {
+            f64::INFINITY
+        } else {
+            1.0
+        }
+    }
+}
+
+/// The terms of [`fsd()`] (same inputs, same errors).
+pub fn fsd_parts(generated: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<FsdParts, EvalError> {
     let dim = check::vector_pair("generated", generated, "gt", gt, MAX_FSD_SET)?;
     for (what, set) in [("generated", generated), ("gt", gt)] {
         if set.len() < 2 {
@@ -43,7 +83,12 @@ pub fn fsd(generated: &[Vec<f32>], gt: &[Vec<f32>]) -> Result<f64, EvalError> {
         .iter()
         .map(|l| l.max(0.0).sqrt())
         .sum();
-    Ok((mean_term + trace(&s1) + trace(&s2) - 2.0 * cross).max(0.0))
+    Ok(FsdParts {
+        mean_term,
+        trace_generated: trace(&s1),
+        trace_gt: trace(&s2),
+        cross,
+    })
 }
 
 /// Averages `m` with its transpose, removing the rounding asymmetry of a product like S·A·S.

@@ -33,7 +33,7 @@ pub mod table;
 
 pub use baselines::{Baseline, SamplesAndReference, baseline_samples};
 pub use check::flatten_offsets;
-pub use fsd::fsd;
+pub use fsd::{FsdParts, fsd, fsd_parts};
 pub use ik::{edit_targets, fabrik};
 pub use manifold::precision_recall;
 pub use onn::o_nn;

@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Baseline, EvalError, baseline_samples, bone_length_error, check, flatten_offsets, fsd, o_nn,
-    precision_recall,
+    Baseline, EvalError, baseline_samples, bone_length_error, check, flatten_offsets, fsd_parts,
+    o_nn, precision_recall,
 };
 
 /// Poses per set that [`score`] compares (DESIGN.md §6: 200 samples against the rig's held-out
@@ -21,8 +21,15 @@ pub const PR_K: usize = 3;
 /// The distribution scores of one method on one rig.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RigScores {
-    /// Fréchet distance of the flattened normalised offsets ([`fsd()`]); lower is better.
+    /// Fréchet distance of the flattened normalised offsets ([`super::fsd()`]); lower is better.
     pub fsd: f64,
+    /// The mean-shift part of the FSD, `‖μ_gen − μ_gt‖²` ([`super::fsd::FsdParts`]).
+    #[serde(default)]
+    pub fsd_mean: f64,
+    /// Total variance of the generated offsets over the ground truth's
+    /// ([`super::fsd::FsdParts::spread`]): below 1 means under-dispersed.
+    #[serde(default)]
+    pub spread: f64,
     /// Improved precision, k = [`PR_K`] ([`precision_recall`]): plausibility, in [0, 1].
     pub precision: f64,
     /// Improved recall, k = [`PR_K`]: diversity, in [0, 1].
@@ -81,8 +88,11 @@ pub fn score(
         rest,
     )?;
     let (precision, recall) = precision_recall(&gen_sub, &ref_sub, PR_K)?;
+    let parts = fsd_parts(&gen_sub, &ref_sub)?;
     Ok(RigScores {
-        fsd: fsd(&gen_sub, &ref_sub)?,
+        fsd: parts.total(),
+        fsd_mean: parts.mean_term,
+        spread: parts.spread(),
         precision,
         recall,
         o_nn: o_nn(&gen_sub, &ref_sub)?,

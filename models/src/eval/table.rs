@@ -113,9 +113,11 @@ fn write_header(out: &mut String, headers: &[&str]) {
 }
 
 /// The score columns both tables share.
-const SCORE_HEADERS: [&str; 6] = [
+const SCORE_HEADERS: [&str; 8] = [
     "FSD",
     "FSD ratio",
+    "FSD mean part",
+    "spread",
     "precision",
     "recall",
     "O_NN",
@@ -123,10 +125,12 @@ const SCORE_HEADERS: [&str; 6] = [
 ];
 
 /// The cells under [`SCORE_HEADERS`].
-fn score_cells(s: &RigScores, ratio: Option<f64>) -> [String; 6] {
+fn score_cells(s: &RigScores, ratio: Option<f64>) -> [String; 8] {
     [
         num(s.fsd),
         opt_num(ratio),
+        num(s.fsd_mean),
+        num(s.spread),
         format!("{:.3}", s.precision),
         format!("{:.3}", s.recall),
         num(s.o_nn),
@@ -138,7 +142,8 @@ fn score_cells(s: &RigScores, ratio: Option<f64>) -> [String; 6] {
 /// appearance, methods in input order) and a table with one mean row per method.
 ///
 /// Columns: FSD; the FSD ratio (FSD ÷ min(gaussian FSD, random-rotations FSD) on the same rig,
-/// "—" where neither baseline row exists); precision; recall; O_NN; bone-length error in
+/// "—" where neither baseline row exists); the FSD's mean-shift part; the spread (generated
+/// over ground-truth total variance); precision; recall; O_NN; bone-length error in
 /// percent; then every extra column. The mean table has one row per method (in order of first
 /// appearance) with its rig count; its FSD ratio is the *geometric* mean over the rigs that
 /// have one (the quality target), every other column the arithmetic mean over the method's
@@ -178,6 +183,8 @@ pub fn markdown_table(rows: &[EvalRow]) -> String {
         };
         let means = RigScores {
             fsd: col(|s| s.fsd),
+            fsd_mean: col(|s| s.fsd_mean),
+            spread: col(|s| s.spread),
             precision: col(|s| s.precision),
             recall: col(|s| s.recall),
             o_nn: col(|s| s.o_nn),

@@ -76,6 +76,12 @@ pub struct TrainConfig {
     /// before the term existed load as 0).
     #[serde(default)]
     pub bone_weight: f32,
+    /// Cap on the per-row x0 loss weight `1/c_out²` (EDM's weighting, which makes the loss on
+    /// the network's raw output equal at every noise level). A low cap spends little effort on
+    /// the lowest noise levels, where the final poses' fine detail (bone lengths) is decided.
+    /// Checkpoints from before the option load as 25, the value it replaced.
+    #[serde(default = "default_weight_cap")]
+    pub weight_cap: f32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -103,9 +109,15 @@ impl Default for TrainConfig {
             eval_every: 1000,
             checkpoint_every: 500,
             bone_weight: 5.0,
+            weight_cap: default_weight_cap(),
             augment: AugmentOptions::default(),
         }
     }
+}
+
+/// The loss weight cap of the runs made before [`TrainConfig::weight_cap`] existed.
+fn default_weight_cap() -> f32 {
+    25.0
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
@@ -413,8 +425,8 @@ impl Trainer {
         })
     }
 
-    /// The weighted x0 loss of a batch (EDM weighting 1/c_out², capped so the lowest noise
-    /// levels do not dominate).
+    /// The weighted x0 loss of a batch (EDM weighting 1/c_out², capped at
+    /// [`TrainConfig::weight_cap`]).
     fn loss(&self, batch: &Batch) -> Result<Tensor, TrainError> {
         let prepared = batch
             .conds
@@ -434,7 +446,7 @@ impl Trainer {
             sa.push(a.sqrt() as f32);
             sb.push((1.0 - a).sqrt() as f32);
             let (_, _, c_out) = self.model.precondition(t as f32)?;
-            w.push((1.0 / (c_out * c_out).max(1e-6)).min(25.0));
+            w.push((1.0 / (c_out * c_out).max(1e-6)).min(self.cfg.weight_cap));
         }
         let col = |v: Vec<f32>| Tensor::from_vec(v, (ts.len(), 1, 1), &self.device);
         let x_t = (batch.x0.broadcast_mul(&col(sa)?)? + batch.noise.broadcast_mul(&col(sb)?)?)?;
