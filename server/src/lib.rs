@@ -8,6 +8,7 @@
 pub mod config;
 pub mod convert;
 pub mod edge;
+pub mod health;
 pub mod logging;
 pub mod metrics;
 pub mod output;

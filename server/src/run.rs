@@ -157,7 +157,8 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
     });
 
     // Health: NOT_SERVING until warmup; follows the model thread afterwards.
-    let (health, health_service) = tonic_health::server::health_reporter();
+    let health = tonic_health::server::HealthReporter::new();
+    let (health_service, health_shutdown) = crate::health::draining_health(health.clone());
     for name in ["", SERVICE_NAME] {
         health
             .set_service_status(name, ServingStatus::NotServing)
@@ -262,6 +263,9 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
                         .set_service_status(name, ServingStatus::NotServing)
                         .await;
                 }
+                // Watchers get NOT_SERVING and their streams end, so they do not hold the
+                // drain open.
+                health_shutdown.begin();
                 let _ = drained_tx.send(());
             }
         };

@@ -207,10 +207,25 @@ async fn health_is_not_serving_until_warmup_is_done() {
         client.health("").await.expect("health"),
         ServingStatus::Serving
     );
-    // An open Watch is an in-flight call: shutdown would wait for it (up to the drain
-    // timeout), so end it first.
-    drop(watch);
-    handle.shutdown().await.expect("shutdown");
+    // An open Watch must not hold the drain: shutdown sends it NOT_SERVING, ends it, and
+    // finishes well inside the drain timeout (20 s here).
+    let stopping = Instant::now();
+    let shutdown = tokio::spawn(handle.shutdown());
+    let mut last = None;
+    while let Some(msg) = tokio::time::timeout(Duration::from_secs(10), watch.message())
+        .await
+        .expect("the watch stream ends at shutdown")
+        .expect("stream")
+    {
+        last = Some(msg.status);
+    }
+    assert_eq!(last, Some(ServingStatus::NotServing as i32));
+    shutdown.await.expect("join").expect("shutdown");
+    assert!(
+        stopping.elapsed() < Duration::from_secs(10),
+        "shutdown waited {:?} on an open Watch",
+        stopping.elapsed()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
