@@ -73,6 +73,10 @@ struct Args {
     /// row loses its mesh features).
     #[arg(long, default_value_t = 0.0)]
     proportions: f32,
+    /// Probability per row of dropping some end effectors, and (separately) of inserting a
+    /// mid-joint into a single-child bone.
+    #[arg(long, default_value_t = 0.25)]
+    topology: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -97,6 +101,7 @@ fn main() -> anyhow::Result<()> {
         ("--mesh-dropout", args.mesh_dropout),
         ("--feature-dropout", args.feature_dropout),
         ("--proportions", args.proportions),
+        ("--topology", args.topology),
     ] {
         anyhow::ensure!(
             (0.0..=1.0).contains(&p),
@@ -148,6 +153,8 @@ fn main() -> anyhow::Result<()> {
     cfg.optim.lr = args.lr;
     cfg.bone_weight = args.bone_weight;
     cfg.augment.proportions = args.proportions;
+    cfg.augment.drop_leaves = args.topology;
+    cfg.augment.insert_mid = args.topology;
     anyhow::ensure!(
         args.weight_cap.is_finite() && args.weight_cap >= 1.0,
         "--weight-cap {} must be a finite number ≥ 1",
