@@ -166,22 +166,30 @@ pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
             pose[j] = pose[p] + (posed[j] - posed[p]) * scales[j];
         }
     }
-    let min_y = |v: &[Vec3]| v.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
-    let diagonal = |v: &[Vec3]| {
-        let lo = v.iter().fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
-        let hi = v
-            .iter()
-            .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
-        (hi - lo).length()
-    };
-    let lift = Vec3::new(0.0, min_y(&sample.rest) - min_y(&rest), 0.0);
-    let (before, after) = (diagonal(&sample.rest), diagonal(&rest));
+    let lift = Vec3::new(0.0, lowest_y(&sample.rest) - lowest_y(&rest), 0.0);
+    let (before, after) = (bbox_diagonal(&sample.rest), bbox_diagonal(&rest));
     let k = if after > 1e-6 { before / after } else { 1.0 };
     for j in 0..n {
         let r = (rest[j] + lift) * k;
         sample.offsets[j] = (pose[j] + lift) * k - r;
         sample.rest[j] = r;
     }
+}
+
+/// The lowest y of `points` (+∞ for none).
+fn lowest_y(points: &[Vec3]) -> f32 {
+    points.iter().map(|p| p.y).fold(f32::INFINITY, f32::min)
+}
+
+/// The diagonal of the axis-aligned bounding box of `points`.
+fn bbox_diagonal(points: &[Vec3]) -> f32 {
+    let lo = points
+        .iter()
+        .fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
+    let hi = points
+        .iter()
+        .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
+    (hi - lo).length()
 }
 
 /// Random proportion factors for [`rescale_bones`]: `exp(σ·(u_limb + u_bone))` with standard
@@ -328,16 +336,8 @@ mod tests {
                 "bone {j} turned"
             );
         }
-        let diag = |v: &[Vec3]| {
-            let lo = v.iter().fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
-            let hi = v
-                .iter()
-                .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
-            (hi - lo).length()
-        };
-        assert!((diag(&s.rest) - diag(&before.rest)).abs() < 1e-5);
-        let min_y = |v: &[Vec3]| v.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
-        assert!((min_y(&s.rest) - min_y(&before.rest)).abs() < 1e-6);
+        assert!((bbox_diagonal(&s.rest) - bbox_diagonal(&before.rest)).abs() < 1e-5);
+        assert!((lowest_y(&s.rest) - lowest_y(&before.rest)).abs() < 1e-6);
         // Bad factors leave the sample alone.
         let mut t = chain();
         rescale_bones(&mut t, &[1.0, -1.0, 1.0, 1.0]);
