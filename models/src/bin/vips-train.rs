@@ -108,6 +108,11 @@ fn main() -> anyhow::Result<()> {
             "{name} {p} is not a probability in [0, 1]"
         );
     }
+    anyhow::ensure!(
+        args.weight_cap.is_finite() && args.weight_cap >= 1.0,
+        "--weight-cap {} must be a finite number ≥ 1",
+        args.weight_cap
+    );
     // candle's CPU kernels size their pool from RAYON_NUM_THREADS; set it before any kernel
     // runs so the run uses exactly the cores asked for.
     // SAFETY: set before any other thread starts.
@@ -155,11 +160,6 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.proportions = args.proportions;
     cfg.augment.drop_leaves = args.topology;
     cfg.augment.insert_mid = args.topology;
-    anyhow::ensure!(
-        args.weight_cap.is_finite() && args.weight_cap >= 1.0,
-        "--weight-cap {} must be a finite number ≥ 1",
-        args.weight_cap
-    );
     cfg.weight_cap = args.weight_cap;
     let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
     trainer.run(args.budget_min * 60.0)?;
