@@ -4,7 +4,7 @@ mod net_common;
 
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
-    Denoiser, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition, weights,
+    Denoiser, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition, RootLinks, weights,
 };
 use net_common::{max_abs_diff, random_model, random_rig, small_config};
 use rand::{Rng, SeedableRng};
@@ -62,7 +62,7 @@ fn relations_follow_the_documented_rules() {
     );
     assert_eq!(c.edge(8, 0), None);
     // Two ones per pair in the tables.
-    let (q, k) = c.relation_tables(5).unwrap();
+    let (q, k) = c.relation_tables(5, RootLinks::Separate).unwrap();
     assert_eq!(q.dims(), &[8, 12, 8]);
     let sums: Vec<f32> = q.sum(1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
     assert!(sums.iter().all(|&s| s == 2.0));
@@ -80,6 +80,45 @@ fn relations_follow_the_documented_rules() {
         .to_scalar::<f32>()
         .unwrap();
     assert_eq!(d, 0.0);
+}
+
+#[test]
+fn sibling_root_links_join_the_trees_of_a_forest() {
+    // Two trees, like legs under an unweighted body bone: 0 -> 1 -> 2 and 3 -> 4.
+    let parents = [None, Some(0), Some(1), None, Some(3)];
+    let c = RigCondition::new(&[[0.0; 3]; 5], &vec![vec![]; 5], &parents, &Device::Cpu).unwrap();
+    let (sep, sib) = (RootLinks::Separate, RootLinks::Siblings);
+    assert_eq!(c.relation(0, 3, 5, sep), Some((5, EdgeType::None)));
+    assert_eq!(c.relation(0, 3, 5, sib), Some((2, EdgeType::Sibling)));
+    assert_eq!(
+        c.relation(2, 4, 5, sib),
+        Some((5, EdgeType::EndEffector)),
+        "2+1+2 hops"
+    );
+    assert_eq!(c.relation(1, 4, 10, sib), Some((4, EdgeType::EndEffector)));
+    assert_eq!(c.relation(4, 0, 10, sib), Some((3, EdgeType::None)));
+    // Inside one tree the two policies agree.
+    for (i, j) in [(0, 2), (2, 1), (3, 4)] {
+        assert_eq!(c.relation(i, j, 5, sep), c.relation(i, j, 5, sib));
+    }
+    assert_eq!(c.relation(5, 0, 5, sib), None);
+    // The model reads the policy from its config: same weights, different outputs on a
+    // forest, the same outputs on a single tree.
+    let feats = vec![vec![0.1f32; 8]; 5];
+    let forest = RigCondition::new(&[[0.0; 3]; 5], &feats, &parents, &Device::Cpu).unwrap();
+    let chain = [None, Some(0), Some(1), Some(2), Some(3)];
+    let tree = RigCondition::new(&[[0.0; 3]; 5], &feats, &chain, &Device::Cpu).unwrap();
+    let out = |links, rig: &RigCondition| {
+        let mut cfg = small_config();
+        cfg.root_links = links;
+        let (model, _vars) = random_model(&cfg, 7);
+        let prepared = model.prepare(rig).unwrap();
+        let (x, t) = batch(&[&prepared], 5, 3);
+        let y = model.forward(&[&prepared], &x, &t).unwrap();
+        y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    assert!(max_abs_diff(&out(sep, &forest), &out(sib, &forest)) > 1e-4);
+    assert_eq!(max_abs_diff(&out(sep, &tree), &out(sib, &tree)), 0.0);
 }
 
 #[test]

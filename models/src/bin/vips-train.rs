@@ -14,6 +14,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Parser;
 use models::data::{BuildOptions, load_or_build};
+use models::net::RootLinks;
 use models::train::{TrainConfig, Trainer};
 
 /// Command-line options.
@@ -77,6 +78,27 @@ struct Args {
     /// mid-joint into a single-child bone.
     #[arg(long, default_value_t = 0.25)]
     topology: f32,
+    /// Probability per row of tilting the whole pose about a random horizontal axis through
+    /// the root (floor contact kept).
+    #[arg(long, default_value_t = 0.0)]
+    tilt: f32,
+    /// Standard deviation of the tilt angle, in radians.
+    #[arg(long, default_value_t = 0.3)]
+    tilt_sigma: f32,
+    /// Seeds of every procedural creature kind added to the training split (0: none).
+    #[arg(long, default_value_t = 0)]
+    procedural: u64,
+    /// How the trees of a multi-root rig relate in the attention: `separate` (far apart) or
+    /// `siblings` (roots as siblings under one virtual root).
+    #[arg(long, default_value = "separate", value_parser = ["separate", "siblings"])]
+    root_links: String,
+    /// Share of rows trained at the lowest noise levels (`--low-t-levels` of them) rather
+    /// than at a uniform level.
+    #[arg(long, default_value_t = 0.0)]
+    low_t_share: f32,
+    /// How many of the lowest levels `--low-t-share` draws from.
+    #[arg(long, default_value_t = 4)]
+    low_t_levels: u32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -102,6 +124,8 @@ fn main() -> anyhow::Result<()> {
         ("--feature-dropout", args.feature_dropout),
         ("--proportions", args.proportions),
         ("--topology", args.topology),
+        ("--tilt", args.tilt),
+        ("--low-t-share", args.low_t_share),
     ] {
         anyhow::ensure!(
             (0.0..=1.0).contains(&p),
@@ -113,6 +137,21 @@ fn main() -> anyhow::Result<()> {
         "--weight-cap {} must be a finite number ≥ 1",
         args.weight_cap
     );
+    anyhow::ensure!(
+        args.tilt_sigma.is_finite() && (0.0..=std::f32::consts::PI).contains(&args.tilt_sigma),
+        "--tilt-sigma {} must be an angle in [0, π] radians",
+        args.tilt_sigma
+    );
+    anyhow::ensure!(
+        (1..=100).contains(&args.low_t_levels),
+        "--low-t-levels {} is not in 1..=100",
+        args.low_t_levels
+    );
+    anyhow::ensure!(
+        args.procedural <= 1000,
+        "--procedural {} is more seeds than the 1000 allowed",
+        args.procedural
+    );
     // candle's CPU kernels size their pool from RAYON_NUM_THREADS; set it before any kernel
     // runs so the run uses exactly the cores asked for.
     // SAFETY: set before any other thread starts.
@@ -121,7 +160,10 @@ fn main() -> anyhow::Result<()> {
     let ds = load_or_build(
         &args.rigs,
         &args.cache,
-        &BuildOptions::default(),
+        &BuildOptions {
+            procedural_seeds: args.procedural,
+            ..BuildOptions::default()
+        },
         args.rebuild,
     )
     .context("building the dataset")?;
@@ -153,6 +195,11 @@ fn main() -> anyhow::Result<()> {
     cfg.model.layers = args.layers;
     cfg.model.heads = args.heads;
     cfg.model.ffn = args.ffn;
+    cfg.model.root_links = if args.root_links == "siblings" {
+        RootLinks::Siblings
+    } else {
+        RootLinks::Separate
+    };
     cfg.optim.total = args.steps;
     cfg.optim.warmup = args.warmup;
     cfg.optim.lr = args.lr;
@@ -161,6 +208,10 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.drop_leaves = args.topology;
     cfg.augment.insert_mid = args.topology;
     cfg.weight_cap = args.weight_cap;
+    cfg.low_t_share = args.low_t_share;
+    cfg.low_t_levels = args.low_t_levels;
+    cfg.augment.tilt = args.tilt;
+    cfg.augment.tilt_sigma = args.tilt_sigma;
     let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
     trainer.run(args.budget_min * 60.0)?;
     let notes = format!(

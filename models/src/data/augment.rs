@@ -39,6 +39,11 @@ pub struct AugmentOptions {
     /// Spread of the proportion factors: each bone's log-scale is the sum of a per-limb and a
     /// per-bone normal term with this standard deviation.
     pub proportion_sigma: f32,
+    /// Probability that a sample's pose is tilted as a whole ([`tilt_pose`]): the whole-body
+    /// lean, dip and fall that an unseen skeleton's poses share with every other skeleton.
+    pub tilt: f32,
+    /// Standard deviation of the tilt angle, in radians.
+    pub tilt_sigma: f32,
 }
 
 impl Default for AugmentOptions {
@@ -50,6 +55,8 @@ impl Default for AugmentOptions {
             insert_mid: 0.25,
             proportions: 0.0,
             proportion_sigma: 0.2,
+            tilt: 0.0,
+            tilt_sigma: 0.3,
         }
     }
 }
@@ -176,6 +183,30 @@ pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
     }
 }
 
+/// Rotates the posed skeleton (rest + offsets) by `angle` radians about the horizontal axis at
+/// `heading` radians from +X, through the posed root, then shifts it vertically so its lowest
+/// joint keeps its height. The rest pose (and so the features) stay as they are: the sample is
+/// the same character, leaning. A sample without nodes is left untouched.
+pub fn tilt_pose(sample: &mut Sample, heading: f32, angle: f32) {
+    let Some(root) = sample.parents.iter().position(Option::is_none) else {
+        return;
+    };
+    let posed: Vec<Vec3> = sample
+        .rest
+        .iter()
+        .zip(&sample.offsets)
+        .map(|(r, o)| *r + *o)
+        .collect();
+    let q = Quat::from_axis_angle(Vec3::new(heading.cos(), 0.0, heading.sin()), angle);
+    let pivot = posed[root];
+    let tilted: Vec<Vec3> = posed.iter().map(|p| pivot + q * (*p - pivot)).collect();
+    // The floor contact of the frame is kept, so a tilt reads as a lean or a fall, not a float.
+    let lift = Vec3::new(0.0, lowest_y(&posed) - lowest_y(&tilted), 0.0);
+    for ((o, t), r) in sample.offsets.iter_mut().zip(&tilted).zip(&sample.rest) {
+        *o = *t + lift - *r;
+    }
+}
+
 /// The lowest y of `points` (+∞ for none).
 fn lowest_y(points: &[Vec3]) -> f32 {
     points.iter().map(|p| p.y).fold(f32::INFINITY, f32::min)
@@ -265,6 +296,12 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
         let scales = proportion_scales(&sample.parents, opts.proportion_sigma, rng);
         rescale_bones(sample, &scales);
         sample.mesh = None;
+    }
+    // Guarded so that runs without tilts draw the same random numbers as before it existed.
+    if opts.tilt > 0.0 && rng.random::<f32>() < opts.tilt {
+        let heading = rng.random_range(0.0..std::f32::consts::TAU);
+        let angle: f32 = rng.sample::<f32, _>(rand_distr::StandardNormal) * opts.tilt_sigma;
+        tilt_pose(sample, heading, angle);
     }
     let yaw = if opts.yaw {
         rng.random_range(0.0..std::f32::consts::TAU)
@@ -373,5 +410,44 @@ mod tests {
             assert_eq!(s.rest.len(), s.offsets.len());
             assert_eq!(s.rest[0].length(), 0.0, "root stays on the yaw axis");
         }
+    }
+
+    #[test]
+    fn tilt_turns_the_pose_about_the_root_and_keeps_the_floor() {
+        let mut s = chain();
+        let before = s.clone();
+        let posed = |s: &Sample| -> Vec<Vec3> {
+            s.rest
+                .iter()
+                .zip(&s.offsets)
+                .map(|(r, o)| *r + *o)
+                .collect()
+        };
+        // Heading 0 is the +X axis: a quarter turn lays the +Y chain along +Z.
+        tilt_pose(&mut s, 0.0, std::f32::consts::FRAC_PI_2);
+        assert_eq!(
+            s.rest, before.rest,
+            "the rest pose is the character, untouched"
+        );
+        let (p0, p1) = (posed(&before), posed(&s));
+        for i in 0..p0.len() {
+            for j in 0..i {
+                let d = (p0[i].distance(p0[j]) - p1[i].distance(p1[j])).abs();
+                assert!(
+                    d < 1e-5,
+                    "a rigid turn keeps every distance ({i}, {j}: {d})"
+                );
+            }
+        }
+        let low = |p: &[Vec3]| p.iter().map(|q| q.y).fold(f32::INFINITY, f32::min);
+        assert!(
+            (low(&p0) - low(&p1)).abs() < 1e-6,
+            "the lowest joint keeps its height"
+        );
+        let bone = p1[2] - p1[1];
+        assert!(
+            bone.y.abs() < 1e-5 && bone.z > 0.9,
+            "the chain that rose along +Y now runs along +Z: {bone}"
+        );
     }
 }

@@ -21,6 +21,10 @@ pub struct BuildOptions {
     pub fps: f32,
     /// Drop clips that the paper's static-clip filter flags.
     pub filter_static: bool,
+    /// Procedural creatures ([`crate::rig::procedural`]) added to the training split: this many
+    /// seeds of every kind, each kind its own family. They widen the topologies training sees
+    /// (many legs, wings) with the project's own data; σ_P stays that of the real rigs.
+    pub procedural_seeds: u64,
 }
 
 impl Default for BuildOptions {
@@ -28,6 +32,7 @@ impl Default for BuildOptions {
         BuildOptions {
             fps: 10.0,
             filter_static: true,
+            procedural_seeds: 0,
         }
     }
 }
@@ -240,12 +245,64 @@ pub fn build_dataset(
             offsets,
         });
     }
-    let sigma_p = mean_offset_length(rigs.iter().filter(|r| r.split == Split::Train));
+    add_procedural(&mut rigs, opts, &import_opts, &mut report)?;
+    let sigma_p = mean_offset_length(
+        rigs.iter()
+            .filter(|r| r.split == Split::Train && !r.family.starts_with(PROCEDURAL_FAMILY)),
+    );
     Ok(Dataset {
         rigs,
         sigma_p,
         report,
     })
+}
+
+/// Family prefix of the procedural creatures ([`BuildOptions::procedural_seeds`]).
+pub const PROCEDURAL_FAMILY: &str = "procedural/";
+
+/// Adds `opts.procedural_seeds` seeds of every procedural creature to `rigs` (training split),
+/// each exported to GLB and imported back, so they take the same path as the real files.
+fn add_procedural(
+    rigs: &mut Vec<RigRecord>,
+    opts: &BuildOptions,
+    import_opts: &ImportOptions,
+    report: &mut BuildReport,
+) -> Result<(), DataError> {
+    use crate::rig::procedural::{Creature, glb};
+    for seed in 0..opts.procedural_seeds {
+        for kind in Creature::ALL {
+            let path = format!("{PROCEDURAL_FAMILY}{}-{seed}.glb", kind.name());
+            let bytes = glb(kind, seed).map_err(|e| DataError::Procedural {
+                name: path.clone(),
+                reason: e.to_string(),
+            })?;
+            let rig =
+                import_rig(&bytes, &path, import_opts).map_err(|e| DataError::Procedural {
+                    name: path.clone(),
+                    reason: e.to_string(),
+                })?;
+            let norm = NormalisedRig::new(&rig);
+            let (clips, offsets) = clip_offsets(&rig, &norm, opts, report);
+            if clips.is_empty() {
+                continue;
+            }
+            report.clips_kept += clips.len();
+            report.frames += offsets.len();
+            let family = format!("{PROCEDURAL_FAMILY}{}", kind.name());
+            rigs.push(RigRecord {
+                path,
+                lineage: family.clone(),
+                family,
+                split: Split::Train,
+                parents: rig.node_parents.clone(),
+                rest: norm.rest.iter().map(|p| p.to_array()).collect(),
+                mesh: norm.mesh,
+                clips,
+                offsets,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Mean length of every node offset over every frame of `rigs` (σ_P); 1 when there are none.

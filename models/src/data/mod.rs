@@ -29,6 +29,14 @@ pub enum DataError {
         /// What is wrong.
         reason: String,
     },
+    /// A procedural creature could not be made or imported (a bug, not a data problem).
+    #[error("procedural creature {name}: {reason}")]
+    Procedural {
+        /// The creature's file name.
+        name: String,
+        /// What went wrong.
+        reason: String,
+    },
     /// The cached dataset is malformed or from another version.
     #[error("dataset cache {path}: {reason}")]
     Cache {
@@ -39,9 +47,14 @@ pub enum DataError {
     },
 }
 
+/// Revision of the dataset builder's output. Bump it whenever a change to import,
+/// normalisation, features or the builder changes what a rig turns into, so caches written
+/// before the change are rebuilt instead of reused.
+pub const BUILDER_REVISION: u32 = 2;
+
 /// Loads the dataset for `rigs_dir` from the cache in `cache_dir`, building (and caching) it
 /// when the cache is missing, stale, or `rebuild` is set. The cache key covers the manifest's
-/// bytes and the build options.
+/// bytes, the build options and [`BUILDER_REVISION`].
 pub fn load_or_build(
     rigs_dir: &std::path::Path,
     cache_dir: &std::path::Path,
@@ -56,7 +69,14 @@ pub fn load_or_build(
     })?;
     let mut h = sha2::Sha256::new();
     h.update(&manifest);
+    // The key also names the builder's revision: a cache that an older builder wrote (other
+    // import or normalisation code) must not be trained on as if it were current.
+    h.update(format!("builder={BUILDER_REVISION} "));
     h.update(format!("fps={} static={}", opts.fps, opts.filter_static));
+    // Only a non-default count enters the key, so caches built before the option stay valid.
+    if opts.procedural_seeds > 0 {
+        h.update(format!(" procedural={}", opts.procedural_seeds));
+    }
     let key = hex::encode(h.finalize());
     if !rebuild && let Some(ds) = store::load(cache_dir, "dataset", &key)? {
         return Ok(ds);

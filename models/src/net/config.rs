@@ -47,6 +47,28 @@ pub struct DenoiserConfig {
     /// Layer-norm epsilon.
     #[serde(default = "default_ln_eps")]
     pub ln_eps: f32,
+    /// How the trees of a multi-root rig relate in the attention ([`RootLinks`]). Weights
+    /// saved before the option existed load as [`RootLinks::Separate`], the relations they
+    /// were trained with.
+    #[serde(default)]
+    pub root_links: RootLinks,
+}
+
+/// How the attention relates nodes that lie in different trees of a rig's node forest.
+///
+/// A rig's nodes form a forest whenever a joint with no skin weight (not a node) sits above
+/// weighted ones: the Quaternius dinosaurs' unweighted `Body` bone leaves legs, tail and neck
+/// as ten separate trees, and IK foot bones are roots of their own.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RootLinks {
+    /// Nodes in different trees are as far apart as the hop clip allows, with no edge type.
+    #[default]
+    Separate,
+    /// The roots are siblings under one virtual root: hop(i, j) = depth(i) + depth(j) + 2 for
+    /// nodes of different trees, and two roots are [`super::EdgeType::Sibling`]s. The parts of
+    /// one character stay one skeleton, as they are under the unweighted joints above them.
+    Siblings,
 }
 
 fn default_timesteps() -> usize {
@@ -77,6 +99,7 @@ impl Default for DenoiserConfig {
             precondition: true,
             sigma_data: default_sigma_data(),
             ln_eps: default_ln_eps(),
+            root_links: RootLinks::Separate,
         }
     }
 }

@@ -224,8 +224,9 @@ impl Denoiser {
         if let Some(in_f) = &self.in_f {
             token = (token + in_f.forward(cond.features_tensor())?)?;
         }
-        let (rel_query, rel_key) = cond.relation_tables(self.cfg.max_hops)?;
-        let classes = cond.relation_index(self.cfg.max_hops)?;
+        let links = self.cfg.root_links;
+        let (rel_query, rel_key) = cond.relation_tables(self.cfg.max_hops, links)?;
+        let classes = cond.relation_index(self.cfg.max_hops, links)?;
         Ok(PreparedRig {
             n,
             token,

@@ -22,7 +22,7 @@ pub mod layers;
 pub mod relations;
 pub mod weights;
 
-pub use config::{DenoiserConfig, MAX_NODES, ModelMeta};
+pub use config::{DenoiserConfig, MAX_NODES, ModelMeta, RootLinks};
 pub use denoiser::{Denoiser, PreparedRig};
 pub use layers::Ops;
 pub use relations::{EdgeType, RigCondition};

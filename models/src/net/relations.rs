@@ -4,7 +4,7 @@
 use candle_core::{Device, Tensor};
 
 use super::NetError;
-use super::config::MAX_NODES;
+use super::config::{MAX_NODES, RootLinks};
 
 /// The topological relation of an ordered node pair (i, j), seen from i.
 ///
@@ -52,6 +52,8 @@ pub struct RigCondition {
     hops: Vec<u16>,
     /// Edge types, row-major n×n.
     edges: Vec<EdgeType>,
+    /// Per node, its depth below its tree's root and that root's index.
+    depth_root: Vec<(u16, usize)>,
     rest_t: Tensor,
     features_t: Tensor,
 }
@@ -119,6 +121,7 @@ impl RigCondition {
         let children = children_of(parents)?;
         let hops = hop_distances(parents, &children);
         let edges = edge_types(parents, &children);
+        let depth_root = depths_and_roots(parents);
         let rest_flat: Vec<f32> = rest.iter().flatten().copied().collect();
         let rest_t = Tensor::from_vec(rest_flat, (n, 3), device)?;
         let features_t = Tensor::from_vec(flat.clone(), (n, feature_dim), device)?;
@@ -130,6 +133,7 @@ impl RigCondition {
             parents: parents.to_vec(),
             hops,
             edges,
+            depth_root,
             rest_t,
             features_t,
         })
@@ -197,20 +201,54 @@ impl RigCondition {
     }
 
     /// Hop distance of (i, j), clipped at `max_hops` (nodes in different trees get
-    /// `max_hops`). `None` when an index is out of range.
+    /// `max_hops`: [`RootLinks::Separate`]). `None` when an index is out of range.
     pub fn hop(&self, i: usize, j: usize, max_hops: usize) -> Option<usize> {
-        self.index(i, j)
-            .and_then(|k| self.hops.get(k))
-            .map(|&h| usize::from(h).min(max_hops))
+        self.relation(i, j, max_hops, RootLinks::Separate)
+            .map(|r| r.0)
     }
 
-    /// Edge type of (i, j). `None` when an index is out of range.
+    /// Edge type of (i, j) under [`RootLinks::Separate`]. `None` when an index is out of
+    /// range.
     pub fn edge(&self, i: usize, j: usize) -> Option<EdgeType> {
-        self.index(i, j).and_then(|k| self.edges.get(k)).copied()
+        self.relation(i, j, 1, RootLinks::Separate).map(|r| r.1)
     }
 
     fn index(&self, i: usize, j: usize) -> Option<usize> {
         (i < self.n && j < self.n).then_some(i * self.n + j)
+    }
+
+    /// Hop distance (clipped at `max_hops`) and edge type of pair (i, j), both in range,
+    /// under `links`.
+    fn pair(&self, i: usize, j: usize, max_hops: usize, links: RootLinks) -> (usize, EdgeType) {
+        let p = i * self.n + j;
+        let (mut hop, mut edge) = (usize::from(self.hops[p]), self.edges[p]);
+        if links == RootLinks::Siblings && self.hops[p] == u16::MAX {
+            let ((di, ri), (dj, rj)) = (self.depth_root[i], self.depth_root[j]);
+            hop = usize::from(di) + usize::from(dj) + 2;
+            if i == ri && j == rj {
+                edge = EdgeType::Sibling;
+            }
+        }
+        (hop.min(max_hops), edge)
+    }
+
+    /// The two relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type]`.
+    fn classes(&self, i: usize, j: usize, max_hops: usize, links: RootLinks) -> [usize; 2] {
+        let (hop, edge) = self.pair(i, j, max_hops, links);
+        [hop, max_hops + 1 + edge as usize]
+    }
+
+    /// Hop distance and edge type of (i, j) under `links`, the hop clipped at `max_hops`.
+    /// `None` when an index is out of range.
+    pub fn relation(
+        &self,
+        i: usize,
+        j: usize,
+        max_hops: usize,
+        links: RootLinks,
+    ) -> Option<(usize, EdgeType)> {
+        self.index(i, j)?;
+        Some(self.pair(i, j, max_hops, links))
     }
 
     /// The relation one-hot tables for the attention, each `[n, R, n]` with
@@ -218,19 +256,18 @@ impl RigCondition {
     /// exactly two ones):
     /// - `query[i, r, j]` = 1 when pair (i, j) has class r (used as a batch over i);
     /// - `key[j, r, i]`   = 1 when pair (i, j) has class r (used as a batch over j).
-    pub fn relation_tables(&self, max_hops: usize) -> Result<(Tensor, Tensor), NetError> {
+    pub fn relation_tables(
+        &self,
+        max_hops: usize,
+        links: RootLinks,
+    ) -> Result<(Tensor, Tensor), NetError> {
         let n = self.n;
         let r = max_hops + 1 + EdgeType::COUNT;
         let mut q = vec![0f32; n * r * n];
         let mut k = vec![0f32; n * r * n];
         for i in 0..n {
             for j in 0..n {
-                let p = i * n + j;
-                let classes = [
-                    usize::from(self.hops[p]).min(max_hops),
-                    max_hops + 1 + self.edges[p] as usize,
-                ];
-                for c in classes {
+                for c in self.classes(i, j, max_hops, links) {
                     q[(i * r + c) * n + j] = 1.0;
                     k[(j * r + c) * n + i] = 1.0;
                 }
@@ -248,23 +285,20 @@ impl RigCondition {
     /// The relation classes of every pair as indices into the R relation embeddings,
     /// row-major n×n: `[hop class, max_hops + 1 + edge type]` (what the fused attention reads
     /// instead of the one-hot tables).
-    pub(crate) fn relation_index(&self, max_hops: usize) -> Result<Vec<[u8; 2]>, NetError> {
+    pub(crate) fn relation_index(
+        &self,
+        max_hops: usize,
+        links: RootLinks,
+    ) -> Result<Vec<[u8; 2]>, NetError> {
         if max_hops + 1 + EdgeType::COUNT > usize::from(u8::MAX) {
             return Err(NetError::Config {
                 field: "max_hops",
                 msg: format!("{max_hops} is too large"),
             });
         }
-        Ok(self
-            .hops
-            .iter()
-            .zip(&self.edges)
-            .map(|(&h, &e)| {
-                [
-                    usize::from(h).min(max_hops) as u8,
-                    (max_hops + 1 + e as usize) as u8,
-                ]
-            })
+        let n = self.n;
+        Ok((0..n * n)
+            .map(|p| self.classes(p / n, p % n, max_hops, links).map(|c| c as u8))
             .collect())
     }
 }
@@ -329,6 +363,21 @@ fn hop_distances(parents: &[Option<usize>], children: &[Vec<usize>]) -> Vec<u16>
         }
     }
     out
+}
+
+/// Per node, its depth below the root of its tree and that root's index.
+fn depths_and_roots(parents: &[Option<usize>]) -> Vec<(u16, usize)> {
+    (0..parents.len())
+        .map(|i| {
+            let (mut cur, mut depth) = (i, 0u16);
+            // The forest was checked for cycles, so every walk ends at a root.
+            while let Some(p) = parents[cur] {
+                cur = p;
+                depth = depth.saturating_add(1);
+            }
+            (depth, cur)
+        })
+        .collect()
 }
 
 fn edge_types(parents: &[Option<usize>], children: &[Vec<usize>]) -> Vec<EdgeType> {

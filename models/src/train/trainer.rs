@@ -82,6 +82,15 @@ pub struct TrainConfig {
     /// Checkpoints from before the option load as 25, the value it replaced.
     #[serde(default = "default_weight_cap")]
     pub weight_cap: f32,
+    /// Share of rows whose timestep is drawn from the `low_t_levels` lowest levels instead of
+    /// all T. The sample's last step is the network's x̂0 at level 0, so how well the network
+    /// removes that level's noise sets the raw pose's fine detail (bone lengths); a uniform
+    /// draw gives those levels only a few % of the rows. Older checkpoints load as 0.
+    #[serde(default)]
+    pub low_t_share: f32,
+    /// How many of the lowest levels [`TrainConfig::low_t_share`] draws from.
+    #[serde(default = "default_low_t_levels")]
+    pub low_t_levels: u32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -110,6 +119,8 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             bone_weight: 5.0,
             weight_cap: default_weight_cap(),
+            low_t_share: 0.0,
+            low_t_levels: default_low_t_levels(),
             augment: AugmentOptions::default(),
         }
     }
@@ -118,6 +129,11 @@ impl Default for TrainConfig {
 /// The loss weight cap of the runs made before [`TrainConfig::weight_cap`] existed.
 fn default_weight_cap() -> f32 {
     25.0
+}
+
+/// The default of [`TrainConfig::low_t_levels`].
+fn default_low_t_levels() -> u32 {
+    4
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
@@ -375,8 +391,17 @@ impl Trainer {
             let frame = clip.start + rng.random_range(0..clip.len);
             rows.push(self.row(rig, frame, rng, true)?);
         }
+        let levels = self.cfg.model.timesteps as u32;
+        let low = self.cfg.low_t_levels.clamp(1, levels);
         let t: Vec<u32> = (0..rows.len())
-            .map(|_| rng.random_range(0..self.cfg.model.timesteps as u32))
+            .map(|_| {
+                // Guarded so that runs without the option draw the numbers they always drew.
+                if self.cfg.low_t_share > 0.0 && rng.random::<f32>() < self.cfg.low_t_share {
+                    rng.random_range(0..low)
+                } else {
+                    rng.random_range(0..levels)
+                }
+            })
             .collect();
         self.assemble(rows, t, rng)
     }
