@@ -4,7 +4,8 @@ mod net_common;
 
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
-    Denoiser, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition, RootLinks, weights,
+    Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition,
+    RootLinks, weights,
 };
 use net_common::{max_abs_diff, random_model, random_rig, small_config};
 use rand::{Rng, SeedableRng};
@@ -286,7 +287,19 @@ fn padding_does_not_change_a_rows_output() {
 
 #[test]
 fn every_variable_gets_a_gradient() {
-    let cfg = small_config();
+    every_variable_gets_a_gradient_with(small_config());
+}
+
+#[test]
+fn every_variable_gets_a_gradient_with_the_bone_input() {
+    let cfg = DenoiserConfig {
+        bone_input_scale: 0.12,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg);
+}
+
+fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig) {
     let (model, varmap) = random_model(&cfg, 21);
     let ca = random_rig(6, cfg.feature_dim, 22);
     let cb = random_rig(10, cfg.feature_dim, 23);

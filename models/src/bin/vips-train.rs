@@ -99,6 +99,10 @@ struct Args {
     /// How many of the lowest levels `--low-t-share` draws from.
     #[arg(long, default_value_t = 4)]
     low_t_levels: u32,
+    /// Give every node's token its bone as the noisy pose has it (length error and direction),
+    /// so the network can see and undo the last noise level's bone stretch.
+    #[arg(long)]
+    bone_input: bool,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -195,6 +199,9 @@ fn main() -> anyhow::Result<()> {
     cfg.model.layers = args.layers;
     cfg.model.heads = args.heads;
     cfg.model.ffn = args.ffn;
+    if args.bone_input {
+        cfg.model.bone_input_scale = ds.sigma_p;
+    }
     cfg.model.root_links = if args.root_links == "siblings" {
         RootLinks::Siblings
     } else {

@@ -52,6 +52,12 @@ pub struct DenoiserConfig {
     /// were trained with.
     #[serde(default)]
     pub root_links: RootLinks,
+    /// When > 0, every node's token also reads its bone as the noisy pose has it
+    /// ([`super::Denoiser`]'s bone input), and this is σ_P: the normalised length of one unit
+    /// of x, which puts rest bones and offsets in one frame. 0 turns the input off (weights
+    /// saved before it existed).
+    #[serde(default)]
+    pub bone_input_scale: f32,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -100,6 +106,7 @@ impl Default for DenoiserConfig {
             sigma_data: default_sigma_data(),
             ln_eps: default_ln_eps(),
             root_links: RootLinks::Separate,
+            bone_input_scale: 0.0,
         }
     }
 }
@@ -156,6 +163,12 @@ impl DenoiserConfig {
                 format!("{} must be finite and > 0", self.sigma_data),
             );
         }
+        if !(self.bone_input_scale.is_finite() && self.bone_input_scale >= 0.0) {
+            return bad(
+                "bone_input_scale",
+                format!("{} must be finite and ≥ 0", self.bone_input_scale),
+            );
+        }
         if !(self.ln_eps.is_finite() && self.ln_eps > 0.0) {
             return bad("ln_eps", format!("{} must be finite and > 0", self.ln_eps));
         }
@@ -203,6 +216,11 @@ impl DenoiserConfig {
         } else {
             0
         };
+        let bone = if self.bone_input_scale > 0.0 {
+            super::denoiser::BONE_INPUTS * d + d
+        } else {
+            0
+        };
         let time = (2 * self.time_freqs * d + d) + (d * d + d);
         let layer = 2 * (2 * d) // two layer norms
             + (d * 3 * d + 3 * d) // qkv
@@ -211,7 +229,7 @@ impl DenoiserConfig {
             + (d * self.ffn + self.ffn)
             + (self.ffn * d + d);
         let head = 2 * d + (d * d + d) + (d * 3 + 3);
-        input + features + time + self.layers * layer + head
+        input + features + bone + time + self.layers * layer + head
     }
 }
 

@@ -32,6 +32,13 @@ fn shard_tokens() -> usize {
     })
 }
 
+/// Values per token of the bone input ([`DenoiserConfig::bone_input_scale`]).
+pub const BONE_INPUTS: usize = 10;
+
+/// Rest bones shorter than this (normalised units) give no bone input: their direction is
+/// noise.
+const BONE_FLOOR: f32 = 0.01;
+
 /// Additive logit for padded keys: far below any real logit, yet finite so that a fully
 /// padded query row (whose output is discarded) cannot produce NaN.
 const MASKED: f32 = -1e9;
@@ -102,7 +109,10 @@ impl PreparedRig {
 /// noise the prediction is then close to x_t by construction, which keeps DDIM inversion
 /// well conditioned. With it off, `x̂0 = F`.
 ///
-/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `time1`, `time2`,
+/// With [`DenoiserConfig::bone_input_scale`] set, a linear map `in_bone` of each node's bone
+/// as the noisy pose has it (`Denoiser::bone_inputs`) is added to its token.
+///
+/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `time1`, `time2`,
 /// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`.
 #[derive(Clone, Debug)]
 pub struct Denoiser {
@@ -110,6 +120,8 @@ pub struct Denoiser {
     in_x: Linear,
     in_p: Linear,
     in_f: Option<Linear>,
+    /// The bone input's embedding ([`BONE_INPUTS`] → d), when the config turns it on.
+    in_bone: Option<Linear>,
     time1: Linear,
     time2: Linear,
     layers: Vec<Block>,
@@ -142,6 +154,11 @@ impl Denoiser {
         } else {
             None
         };
+        let in_bone = if cfg.bone_input_scale > 0.0 {
+            Some(Linear::new(vb.pp("in_bone"), BONE_INPUTS, d)?)
+        } else {
+            None
+        };
         let layers = (0..cfg.layers)
             .map(|l| Block::new(vb.pp("layers").pp(l), d, cfg.ffn, r, cfg.ln_eps))
             .collect::<Result<Vec<_>, _>>()?;
@@ -157,6 +174,7 @@ impl Denoiser {
             in_x: Linear::new(vb.pp("in_x"), 3, half)?,
             in_p: Linear::new(vb.pp("in_p"), 3, d - half)?,
             in_f,
+            in_bone,
             time1: Linear::new(vb.pp("time1"), 2 * cfg.time_freqs, d)?,
             time2: Linear::new(vb.pp("time2"), d, d)?,
             layers,
@@ -313,6 +331,11 @@ impl Denoiser {
         let (c_in, c_skip, c_out) = (col(c_in)?, col(c_skip)?, col(c_out)?);
 
         // Timestep embedding [B, d].
+        let ts_copy = if self.in_bone.is_some() {
+            ts.clone()
+        } else {
+            Vec::new()
+        };
         let t_col = Tensor::from_vec(ts, (b, 1), &self.device)?;
         let args = t_col.broadcast_mul(&self.freqs)?;
         let sincos = Tensor::cat(&[args.sin()?, args.cos()?], 1)?;
@@ -334,10 +357,14 @@ impl Denoiser {
         let runs = runs_of(rows);
         let padded = rows.iter().any(|r| r.n < jmax);
         let rig_tokens = self.rig_tokens(rows, &runs, jmax)?;
-        let h = ex
+        let mut h = ex
             .broadcast_add(&rig_tokens)?
             .broadcast_add(&temb.unsqueeze(1)?)?
             .reshape((b * jmax, d))?;
+        if let Some(in_bone) = &self.in_bone {
+            let inputs = self.bone_inputs(rows, x_t, &ts_copy, jmax)?;
+            h = (h + in_bone.forward(&inputs)?)?;
+        }
 
         let dims = Dims {
             batch: b,
@@ -382,6 +409,82 @@ impl Denoiser {
             out = out.broadcast_mul(&v)?;
         }
         Ok(out)
+    }
+
+    /// The bone input of every token, `[B·Jmax, BONE_INPUTS]`: for a node with a parent and
+    /// a rest bone of at least [`BONE_FLOOR`], the bone it has in the naive clean estimate
+    /// `x_t/√ᾱ_t` (in normalised units, `b = rest bone + σ_P·(x̃_j − x̃_parent)`), as
+    /// - `e = 2·tanh((|b|/|rest bone| − 1)/2)`, its bounded relative length error;
+    /// - `b/|b|`, its direction;
+    /// - `u = e·|rest bone|/σ_P · b/|b|`, the move along the bone (in x units) that undoes it;
+    /// - `Σ u` over the node and its ancestors: where the node goes when every bone above it
+    ///   takes back its stretch and keeps its direction (an FK sum no 3-layer attention
+    ///   stack computes exactly).
+    ///
+    /// Zeros elsewhere (roots, stub bones, padding). Near t = 0 this is the rigid-bone
+    /// evidence the network needs to remove the last level's noise; at high noise it is
+    /// noise and the timestep embedding lets the network ignore it. Built from tensor
+    /// operations, so guidance gradients pass through it.
+    fn bone_inputs(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        ts: &[f32],
+        jmax: usize,
+    ) -> Result<Tensor, NetError> {
+        let b = rows.len();
+        let scale = self.cfg.bone_input_scale;
+        let mut parent = Vec::with_capacity(b * jmax);
+        let mut rest_bone = vec![0f32; b * jmax * 3];
+        let mut inv_len = vec![0f32; b * jmax];
+        let mut len_x = vec![0f32; b * jmax];
+        // Per row, ancestors[j, a] = 1 when a lies on the path from j up to its root.
+        let mut ancestors = vec![0f32; b * jmax * jmax];
+        for (i, r) in rows.iter().enumerate() {
+            for j in 0..r.n.min(jmax) {
+                let mut cur = Some(j);
+                // Parents form a forest (checked by RigCondition), so the walk ends.
+                while let Some(a) = cur.filter(|&a| a < r.n) {
+                    ancestors[(i * jmax + j) * jmax + a] = 1.0;
+                    cur = r.parents[a];
+                }
+            }
+            for j in 0..jmax {
+                let k = i * jmax + j;
+                let p = r.parents.get(j).copied().flatten().filter(|&p| p < r.n);
+                parent.push(p.map_or(k, |p| i * jmax + p) as u32);
+                let Some(p) = p else { continue };
+                let v: [f32; 3] = std::array::from_fn(|c| r.rest[j][c] - r.rest[p][c]);
+                let len = v.iter().map(|c| c * c).sum::<f32>().sqrt();
+                if len >= BONE_FLOOR {
+                    rest_bone[k * 3..k * 3 + 3].copy_from_slice(&v);
+                    inv_len[k] = 1.0 / len;
+                    len_x[k] = len / scale;
+                }
+            }
+        }
+        let mut inv_sqrt_ab = Vec::with_capacity(b);
+        for &t in ts {
+            let ab = self.schedule.alpha_bar_frac(t)?;
+            inv_sqrt_ab.push((1.0 / ab.sqrt().max(1e-3)) as f32);
+        }
+        let dev = &self.device;
+        let n = b * jmax;
+        let x = x_t
+            .broadcast_mul(&Tensor::from_vec(inv_sqrt_ab, (b, 1, 1), dev)?)?
+            .reshape((n, 3))?;
+        let xp = x.index_select(&Tensor::from_vec(parent, n, dev)?, 0)?;
+        let inv_len = Tensor::from_vec(inv_len, (n, 1), dev)?;
+        let valid = inv_len.gt(0f32)?.to_dtype(DType::F32)?;
+        let bone = (Tensor::from_vec(rest_bone, (n, 3), dev)? + ((x - xp)? * f64::from(scale))?)?;
+        let len = (bone.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+        let err = ((((&len * &inv_len)? - 1.0)? * 0.5)?.tanh()? * 2.0)?.broadcast_mul(&valid)?;
+        let dir = bone.broadcast_div(&len)?.broadcast_mul(&valid)?;
+        let undo = dir.broadcast_mul(&(&err * Tensor::from_vec(len_x, (n, 1), dev)?)?)?;
+        let chain = Tensor::from_vec(ancestors, (b, jmax, jmax), dev)?
+            .matmul(&undo.reshape((b, jmax, 3))?)?
+            .reshape((n, 3))?;
+        Ok(Tensor::cat(&[&err, &dir, &undo, &chain], 1)?)
     }
 
     /// The fused forward as `shards` concurrent single-threaded forwards over contiguous
@@ -552,4 +655,67 @@ fn masks(
         Tensor::from_vec(key, (b, 1, 1, jmax), device)?,
         Tensor::from_vec(valid, (b, jmax, 1), device)?,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    #[test]
+    fn bone_input_reads_the_stretch_of_each_bone_and_nothing_at_roots() {
+        let sigma = 0.1f32;
+        let cfg = DenoiserConfig {
+            d_model: 16,
+            layers: 1,
+            heads: 2,
+            ffn: 16,
+            feature_dim: 0,
+            bone_input_scale: sigma,
+            ..DenoiserConfig::default()
+        };
+        let varmap = VarMap::new();
+        let model = Denoiser::new(super::super::init::seeded(&varmap, 1, &Device::Cpu), &cfg)
+            .expect("model");
+        // A chain 0 -> 1 -> 2 along +Y with 0.2 bones, and a 0.001 stub 2 -> 3.
+        let rest = [
+            [0.0, 0.0, 0.0],
+            [0.0, 0.2, 0.0],
+            [0.0, 0.4, 0.0],
+            [0.0, 0.401, 0.0],
+        ];
+        let parents = [None, Some(0), Some(1), Some(2)];
+        let cond = RigCondition::new(&rest, &vec![vec![]; 4], &parents, &Device::Cpu).unwrap();
+        let prep = model.prepare(&cond).unwrap();
+        // Node 1 moves up 0.02 (0.2 σ): bone 1 is 10 % long, bone 2 10 % short. Padded to 5.
+        let mut x = vec![0f32; 15];
+        x[4] = 0.02 / sigma;
+        let x = Tensor::from_vec(x, (1, 5, 3), &Device::Cpu).unwrap();
+        let inputs = model.bone_inputs(&[&prep], &x, &[0.0], 5).unwrap();
+        let v: Vec<Vec<f32>> = inputs.to_vec2().unwrap();
+        let ab = model.schedule().alpha_bar(Some(0)).unwrap() as f32;
+        let stretch = (0.2 + 0.02 / ab.sqrt()) / 0.2 - 1.0;
+        assert!(
+            (v[1][0] - 2.0 * (stretch / 2.0).tanh()).abs() < 1e-4,
+            "{:?}",
+            v[1]
+        );
+        assert!(v[2][0] < -0.09, "the next bone is short: {:?}", v[2]);
+        assert!((v[1][2] - 1.0).abs() < 1e-5, "the bone points along +Y");
+        // Undoing it moves node 1 down by about the stretch, in x units.
+        assert!((v[1][5] - v[1][0] * 0.2 / sigma).abs() < 1e-4);
+        // The chain sum: node 2 inherits node 1's move and adds its own (opposite) one.
+        assert!((v[1][8] - v[1][5]).abs() < 1e-6);
+        assert!((v[2][8] - (v[1][5] + v[2][5])).abs() < 1e-5, "{:?}", v[2]);
+        for row in [0, 4] {
+            assert!(
+                v[row].iter().all(|&e| e == 0.0),
+                "row {row} is a root or pad"
+            );
+        }
+        assert!(
+            v[3][..8].iter().all(|&e| e == 0.0),
+            "the stub bone has no input of its own"
+        );
+    }
 }
