@@ -94,9 +94,8 @@ fn main() -> anyhow::Result<()> {
             .flatten_all()?
             .to_vec1()?;
         let pred: Vec<_> = y.chunks(n * 3).map(pose).collect();
-        let errs = [&gt, &noisy, &pred].map(|p| bone_length_error(p, &r.rest, &r.parents));
-        let [g, no, p] = [errs[0].as_ref(), errs[1].as_ref(), errs[2].as_ref()]
-            .map(|e| e.map(|v| *v).unwrap_or(f64::NAN));
+        let [g, no, p] = [&gt, &noisy, &pred]
+            .map(|poses| bone_length_error(poses, &r.rest, &r.parents).unwrap_or(f64::NAN));
         let name = r.path.rsplit('/').next().unwrap_or(&r.path);
         println!(
             "{name:28} gt {:5.2}%  noisy {:5.2}%  x0hat {:5.2}%",

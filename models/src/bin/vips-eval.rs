@@ -282,9 +282,10 @@ fn main() -> anyhow::Result<()> {
     )?;
     writeln!(
         md,
-        "Distribution metrics use 200 samples per rig against every ground-truth frame of that rig \
+        "Distribution metrics use {} samples per rig against every ground-truth frame of that rig \
          (normalised frame: bbox diagonal 1). FSD ratio = FSD ÷ min(gaussian, random-rotations) \
          on the same rig; its mean is geometric. Wall time: {:.0} s.\n",
+        args.count,
         started.elapsed().as_secs_f64()
     )?;
     md.push_str(&eval::markdown_table(&rows));

@@ -22,6 +22,17 @@ pub struct Sample {
     pub offsets: Vec<Vec3>,
 }
 
+impl Sample {
+    /// The frame's node positions: rest plus offsets.
+    pub fn posed(&self) -> Vec<Vec3> {
+        self.rest
+            .iter()
+            .zip(&self.offsets)
+            .map(|(r, o)| *r + *o)
+            .collect()
+    }
+}
+
 /// Augmentation probabilities.
 #[derive(Clone, Debug)]
 pub struct AugmentOptions {
@@ -157,12 +168,7 @@ pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
     if scales.len() != n || scales.iter().any(|s| !(s.is_finite() && *s > 0.0)) || n == 0 {
         return;
     }
-    let posed: Vec<Vec3> = sample
-        .rest
-        .iter()
-        .zip(&sample.offsets)
-        .map(|(r, o)| *r + *o)
-        .collect();
+    let posed = sample.posed();
     let mut rest = sample.rest.clone();
     let mut pose = posed.clone();
     // Parents come before their children, so one pass in index order sees each parent's new
@@ -191,12 +197,7 @@ pub fn tilt_pose(sample: &mut Sample, heading: f32, angle: f32) {
     let Some(root) = sample.parents.iter().position(Option::is_none) else {
         return;
     };
-    let posed: Vec<Vec3> = sample
-        .rest
-        .iter()
-        .zip(&sample.offsets)
-        .map(|(r, o)| *r + *o)
-        .collect();
+    let posed = sample.posed();
     let q = Quat::from_axis_angle(Vec3::new(heading.cos(), 0.0, heading.sin()), angle);
     let pivot = posed[root];
     let tilted: Vec<Vec3> = posed.iter().map(|p| pivot + q * (*p - pivot)).collect();
@@ -416,20 +417,14 @@ mod tests {
     fn tilt_turns_the_pose_about_the_root_and_keeps_the_floor() {
         let mut s = chain();
         let before = s.clone();
-        let posed = |s: &Sample| -> Vec<Vec3> {
-            s.rest
-                .iter()
-                .zip(&s.offsets)
-                .map(|(r, o)| *r + *o)
-                .collect()
-        };
+
         // Heading 0 is the +X axis: a quarter turn lays the +Y chain along +Z.
         tilt_pose(&mut s, 0.0, std::f32::consts::FRAC_PI_2);
         assert_eq!(
             s.rest, before.rest,
             "the rest pose is the character, untouched"
         );
-        let (p0, p1) = (posed(&before), posed(&s));
+        let (p0, p1) = (before.posed(), s.posed());
         for i in 0..p0.len() {
             for j in 0..i {
                 let d = (p0[i].distance(p0[j]) - p1[i].distance(p1[j])).abs();

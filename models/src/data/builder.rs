@@ -322,3 +322,43 @@ pub fn mean_offset_length<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> f32 
         (sum / count as f64) as f32
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn procedural_creatures_join_the_training_split_as_their_own_families() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = BuildOptions {
+            procedural_seeds: 2,
+            ..BuildOptions::default()
+        };
+        let ds = build_dataset(dir.path(), &[], &opts).unwrap();
+        assert_eq!(
+            ds.rigs.len(),
+            10,
+            "2 seeds of 5 kinds, each with a moving clip"
+        );
+        let families: std::collections::BTreeSet<&str> =
+            ds.rigs.iter().map(|r| r.family.as_str()).collect();
+        assert_eq!(families.len(), 5);
+        assert!(families.iter().all(|f| f.starts_with(PROCEDURAL_FAMILY)));
+        assert!(ds.rigs.iter().all(|r| r.split == Split::Train));
+        assert!(
+            ds.rigs
+                .iter()
+                .all(|r| r.offsets.len() >= 5 && r.offsets[0].len() == r.rest.len())
+        );
+        assert_eq!(
+            ds.report.frames,
+            ds.rigs.iter().map(|r| r.offsets.len()).sum::<usize>()
+        );
+        // σ_P comes from real rigs only: with none, it is the documented fallback.
+        assert_eq!(ds.sigma_p, 1.0);
+        // Seeds differ, and the same options rebuild the same set.
+        assert_ne!(ds.rigs[0].rest, ds.rigs[5].rest);
+        let again = build_dataset(dir.path(), &[], &opts).unwrap();
+        assert_eq!(again.rigs[3].offsets, ds.rigs[3].offsets);
+    }
+}
