@@ -60,6 +60,58 @@ pub struct PreparedRig {
     rel_index: Arc<RelIndex>,
     rest: Vec<[f32; 3]>,
     parents: Vec<Option<usize>>,
+    /// The rig's constants of the bone input, when the model has one.
+    bones: Option<BoneConsts>,
+}
+
+/// The per-rig constants of [`Denoiser::bone_inputs`], computed once by
+/// [`Denoiser::prepare`] (they depend on the rest pose and the parents only).
+#[derive(Debug)]
+struct BoneConsts {
+    /// Per node, its parent when the node has a usable bone (rest length ≥ [`BONE_FLOOR`]),
+    /// else `None`.
+    parent: Vec<Option<usize>>,
+    /// Per node, its rest bone vector (zeros without a usable bone).
+    rest_bone: Vec<[f32; 3]>,
+    /// Per node, 1 / rest bone length (0 without a usable bone).
+    inv_len: Vec<f32>,
+    /// Per node, the rest bone length in x units (length / σ_P; 0 without a usable bone).
+    len_x: Vec<f32>,
+    /// `ancestors[j·n + a]` = 1 when `a` lies on the path from `j` up to its root.
+    ancestors: Vec<f32>,
+}
+
+impl BoneConsts {
+    fn new(rest: &[[f32; 3]], parents: &[Option<usize>], scale: f32) -> Self {
+        let n = rest.len();
+        let mut out = BoneConsts {
+            parent: vec![None; n],
+            rest_bone: vec![[0.0; 3]; n],
+            inv_len: vec![0.0; n],
+            len_x: vec![0.0; n],
+            ancestors: vec![0.0; n * n],
+        };
+        for j in 0..n {
+            let mut cur = Some(j);
+            // Parents form a forest (checked by RigCondition), so the walk ends.
+            while let Some(a) = cur.filter(|&a| a < n) {
+                out.ancestors[j * n + a] = 1.0;
+                cur = parents[a];
+            }
+            let Some(p) = parents[j].filter(|&p| p < n) else {
+                continue;
+            };
+            let v: [f32; 3] = std::array::from_fn(|c| rest[j][c] - rest[p][c]);
+            let len = v.iter().map(|c| c * c).sum::<f32>().sqrt();
+            out.parent[j] = Some(p);
+            if len >= BONE_FLOOR {
+                out.rest_bone[j] = v;
+                out.inv_len[j] = 1.0 / len;
+                out.len_x[j] = len / scale;
+            }
+        }
+        out
+    }
 }
 
 impl PreparedRig {
@@ -253,6 +305,8 @@ impl Denoiser {
             rel_index: Arc::new(RelIndex::new(n, self.cfg.relation_classes(), classes)?),
             rest: cond.rest().to_vec(),
             parents: cond.parents().to_vec(),
+            bones: (self.cfg.bone_input_scale > 0.0)
+                .then(|| BoneConsts::new(cond.rest(), cond.parents(), self.cfg.bone_input_scale)),
         })
     }
 
@@ -331,8 +385,14 @@ impl Denoiser {
         let (c_in, c_skip, c_out) = (col(c_in)?, col(c_skip)?, col(c_out)?);
 
         // Timestep embedding [B, d].
-        let ts_copy = if self.in_bone.is_some() {
-            ts.clone()
+        // The bone input reads the naive clean estimate x_t/√ᾱ_t.
+        let inv_sqrt_ab = if self.in_bone.is_some() {
+            ts.iter()
+                .map(|&t| {
+                    let ab = self.schedule.alpha_bar_frac(t)?;
+                    Ok((1.0 / ab.sqrt().max(1e-3)) as f32)
+                })
+                .collect::<Result<Vec<f32>, NetError>>()?
         } else {
             Vec::new()
         };
@@ -362,7 +422,7 @@ impl Denoiser {
             .broadcast_add(&temb.unsqueeze(1)?)?
             .reshape((b * jmax, d))?;
         if let Some(in_bone) = &self.in_bone {
-            let inputs = self.bone_inputs(rows, x_t, &ts_copy, jmax)?;
+            let inputs = self.bone_inputs(rows, x_t, inv_sqrt_ab, jmax)?;
             h = (h + in_bone.forward(&inputs)?)?;
         }
 
@@ -429,7 +489,7 @@ impl Denoiser {
         &self,
         rows: &[&PreparedRig],
         x_t: &Tensor,
-        ts: &[f32],
+        inv_sqrt_ab: Vec<f32>,
         jmax: usize,
     ) -> Result<Tensor, NetError> {
         let b = rows.len();
@@ -438,35 +498,30 @@ impl Denoiser {
         let mut rest_bone = vec![0f32; b * jmax * 3];
         let mut inv_len = vec![0f32; b * jmax];
         let mut len_x = vec![0f32; b * jmax];
-        // Per row, ancestors[j, a] = 1 when a lies on the path from j up to its root.
         let mut ancestors = vec![0f32; b * jmax * jmax];
         for (i, r) in rows.iter().enumerate() {
-            for j in 0..r.n.min(jmax) {
-                let mut cur = Some(j);
-                // Parents form a forest (checked by RigCondition), so the walk ends.
-                while let Some(a) = cur.filter(|&a| a < r.n) {
-                    ancestors[(i * jmax + j) * jmax + a] = 1.0;
-                    cur = r.parents[a];
-                }
-            }
+            let c = r.bones.as_ref().ok_or_else(|| NetError::Input {
+                field: "rows",
+                msg: "a rig was prepared by a model without the bone input".into(),
+            })?;
+            let n = r.n.min(jmax);
             for j in 0..jmax {
                 let k = i * jmax + j;
-                let p = r.parents.get(j).copied().flatten().filter(|&p| p < r.n);
-                parent.push(p.map_or(k, |p| i * jmax + p) as u32);
-                let Some(p) = p else { continue };
-                let v: [f32; 3] = std::array::from_fn(|c| r.rest[j][c] - r.rest[p][c]);
-                let len = v.iter().map(|c| c * c).sum::<f32>().sqrt();
-                if len >= BONE_FLOOR {
-                    rest_bone[k * 3..k * 3 + 3].copy_from_slice(&v);
-                    inv_len[k] = 1.0 / len;
-                    len_x[k] = len / scale;
+                parent.push(
+                    c.parent
+                        .get(j)
+                        .copied()
+                        .flatten()
+                        .map_or(k, |p| i * jmax + p) as u32,
+                );
+                if j < n {
+                    rest_bone[k * 3..k * 3 + 3].copy_from_slice(&c.rest_bone[j]);
+                    inv_len[k] = c.inv_len[j];
+                    len_x[k] = c.len_x[j];
+                    ancestors[k * jmax..k * jmax + n]
+                        .copy_from_slice(&c.ancestors[j * r.n..j * r.n + n]);
                 }
             }
-        }
-        let mut inv_sqrt_ab = Vec::with_capacity(b);
-        for &t in ts {
-            let ab = self.schedule.alpha_bar_frac(t)?;
-            inv_sqrt_ab.push((1.0 / ab.sqrt().max(1e-3)) as f32);
         }
         let dev = &self.device;
         let n = b * jmax;
@@ -691,7 +746,9 @@ mod tests {
         let mut x = vec![0f32; 15];
         x[4] = 0.02 / sigma;
         let x = Tensor::from_vec(x, (1, 5, 3), &Device::Cpu).unwrap();
-        let inputs = model.bone_inputs(&[&prep], &x, &[0.0], 5).unwrap();
+        let ab0 = model.schedule().alpha_bar_frac(0.0).unwrap();
+        let inv = vec![(1.0 / ab0.sqrt()) as f32];
+        let inputs = model.bone_inputs(&[&prep], &x, inv, 5).unwrap();
         let v: Vec<Vec<f32>> = inputs.to_vec2().unwrap();
         let ab = model.schedule().alpha_bar(Some(0)).unwrap() as f32;
         let stretch = (0.2 + 0.02 / ab.sqrt()) / 0.2 - 1.0;
