@@ -167,6 +167,10 @@ struct SampleArgs {
     /// DDIM eta.
     #[arg(long, default_value_t = 0.0)]
     eta: f32,
+    /// Bone-length guidance strength over the last steps, 0..=8 (0 = the plain sampler;
+    /// unset = the server default).
+    #[arg(long)]
+    bone_guidance: Option<f32>,
     #[command(flatten)]
     out: OutArgs,
 }
@@ -515,7 +519,8 @@ fn service_info_json(i: &pb::ServiceInfo) -> serde_json::Value {
                    "max_in_flight": l.max_in_flight, "max_output_values": l.max_output_values},
         "defaults": {"count": d.count, "sampler": pb::Sampler::try_from(d.sampler).map(|s| s.as_str_name()).unwrap_or("?"),
                      "ddim_steps": d.ddim_steps, "invert_steps": d.invert_steps, "edit_steps": d.edit_steps,
-                     "edit_strength": d.edit_strength, "frames": d.frames, "chunk_size": d.chunk_size},
+                     "edit_strength": d.edit_strength, "frames": d.frames, "chunk_size": d.chunk_size,
+                     "bone_guidance": d.bone_guidance},
     })
 }
 
@@ -563,6 +568,7 @@ pub async fn run(cli: Cli) -> Result<i32, CliError> {
                     eta: a.eta,
                     output: output_options(&a.out),
                     chunk_size: 0,
+                    bone_guidance: a.bone_guidance,
                 },
             )
             .await?;

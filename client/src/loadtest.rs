@@ -322,6 +322,7 @@ impl Templates {
                 eta: 0.0,
                 output: None,
                 chunk_size: 0,
+                bone_guidance: None,
             },
             edit: pb::ProjectEditRequest {
                 rig: rig_id(&rig.rig_id),

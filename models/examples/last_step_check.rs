@@ -11,13 +11,12 @@
 //! ```
 //! It reads `../shared/data/rigs` through the dataset cache in `cache/`.
 
+mod common;
+
 use anyhow::Context;
 use candle_core::{Device, Tensor};
-use glam::Vec3;
-use models::data::{BuildOptions, load_or_build, split::Split};
+use models::data::split::Split;
 use models::eval::pose_error::bone_length_error;
-use models::features::node_features;
-use models::net::{RigCondition, weights};
 use rand::SeedableRng;
 use rand_distr::Distribution;
 
@@ -28,35 +27,14 @@ fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let model_dir = std::path::PathBuf::from(args.next().context("usage: MODEL_DIR [t]")?);
     let t: usize = args.next().map_or(Ok(0), |s| s.parse())?;
-    let ds = load_or_build(
-        "../shared/data/rigs".as_ref(),
-        "cache".as_ref(),
-        &BuildOptions::default(),
-        false,
-    )?;
-    let loaded = weights::load_dir(&model_dir, &Device::Cpu)?;
+    let (ds, loaded) = common::dataset_and_model(&model_dir)?;
     let (meta, model) = (&loaded.card.meta, &loaded.model);
     let ab = model.schedule().alpha_bar(Some(t))? as f32;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut sums = [0f64; 3];
     let mut rigs = 0f64;
     for r in ds.rigs.iter().filter(|r| r.split == Split::Dev) {
-        let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
-        let feats: Vec<Vec<f32>> = node_features(&rest, &r.parents, r.mesh.as_deref())
-            .into_iter()
-            .map(|f| {
-                f.iter()
-                    .enumerate()
-                    .map(|(k, v)| (v - meta.feature_mean[k]) / meta.feature_std[k])
-                    .collect()
-            })
-            .collect();
-        let prep = model.prepare(&RigCondition::new(
-            &r.rest,
-            &feats,
-            &r.parents,
-            &Device::Cpu,
-        )?)?;
+        let prep = r.prepare(&loaded)?;
         let n = r.rest.len();
         let frames: Vec<&Vec<[f32; 3]>> = r
             .offsets

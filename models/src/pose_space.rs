@@ -150,6 +150,10 @@ pub enum JobRequest {
         seed: u64,
         /// The sampler.
         sampler: SamplerSpec,
+        /// Strength of the bone-length guidance over the last low-noise steps, in
+        /// 0..=[`MAX_BONE_GUIDANCE`]: 0 is the plain sampler; [`DEFAULT_BONE_GUIDANCE`] is
+        /// the setting the model card measures.
+        bone_guidance: f32,
     },
     /// Invert poses (every skin joint, scene frame) to their noise with `steps`-step DDIM,
     /// then decode the noise again to report the reconstruction error.
@@ -524,6 +528,7 @@ impl PoseSpace {
                 count,
                 seed,
                 sampler,
+                bone_guidance,
             } => {
                 self.check_count(count, self.limits.max_count, "count")?;
                 let sampler = match sampler {
@@ -536,7 +541,16 @@ impl PoseSpace {
                         Sampler::Ddim { steps, eta }
                     }
                 };
-                let job = self.engine_job(rig, JobKind::Sample(sampler), count, seed, None)?;
+                let kind = match Guidance::bone_lengths(
+                    rig.net.rest(),
+                    rig.net.parents(),
+                    sigma,
+                    bone_guidance,
+                )? {
+                    Some(guidance) => JobKind::Guided { sampler, guidance },
+                    None => JobKind::Sample(sampler),
+                };
+                let job = self.engine_job(rig, kind, count, seed, None)?;
                 (job, Next::Done, Finish::Poses)
             }
             JobRequest::Invert { poses, steps } => {
@@ -664,6 +678,7 @@ impl PoseSpace {
                     scale: strength,
                     max_ratio: EDIT_MAX_RATIO,
                     impute: true,
+                    last_moves: None,
                 };
                 let finish = Finish::Edited { handles };
                 let cached = match start {
@@ -890,6 +905,10 @@ impl PoseSpace {
 /// Guidance may move a row at most this many times its unguided update per step (Motion
 /// Modes-style clipping).
 const EDIT_MAX_RATIO: f32 = 2.0;
+
+/// The bone-length guidance strength of a Sample when the caller does not choose one, and
+/// the largest accepted (see [`diffusion::DEFAULT_BONE_GUIDANCE`]).
+pub use crate::diffusion::{DEFAULT_BONE_GUIDANCE, MAX_BONE_GUIDANCE};
 
 /// Step counts whose inverted rest pose one rig keeps (callers use one or two).
 pub const REST_LATENTS_PER_RIG: usize = 4;

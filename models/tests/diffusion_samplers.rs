@@ -255,6 +255,7 @@ fn handles() -> Guidance {
         scale: 1.0,
         max_ratio: 2.0,
         impute: false,
+        last_moves: None,
     }
 }
 
@@ -279,6 +280,57 @@ fn guidance_reduces_the_handle_energy() {
     zero.scale = 0.0;
     let same = diffusion::guided(&m, &r, 4, sampler, zero, 3, None).unwrap();
     assert!(max_abs_diff(&same, &free) < 1e-5);
+}
+
+#[test]
+fn last_moves_limits_guidance_to_the_end_of_the_plan() {
+    let m = model(8);
+    let r = rig(&m, 10, 9);
+    let sampler = Sampler::Ddim {
+        steps: 12,
+        eta: 0.0,
+    };
+    let run = |last_moves: Option<usize>| {
+        let mut g = handles();
+        g.last_moves = last_moves;
+        diffusion::guided(&m, &r, 3, sampler, g, 5, None).unwrap()
+    };
+    let free = diffusion::sample(&m, &r, 3, sampler, 5).unwrap();
+    // No guided move is the plain sampler; every move is the same as no limit.
+    assert!(max_abs_diff(&run(Some(0)), &free) < 1e-5);
+    assert!(max_abs_diff(&run(Some(12)), &run(None)) < 1e-6);
+    // Guiding only the last moves changes the result, but less than guiding all of them.
+    let (late, all) = (run(Some(2)), run(None));
+    let (d_late, d_all) = (max_abs_diff(&late, &free), max_abs_diff(&all, &free));
+    assert!(
+        d_late > 1e-4,
+        "the last two moves were not guided ({d_late})"
+    );
+    assert!(d_late < d_all, "late {d_late} vs all {d_all}");
+}
+
+#[test]
+fn bone_length_guidance_keeps_the_rest_bones() {
+    let m = model(8);
+    let r = rig(&m, 10, 9);
+    let sigma_p = 0.5;
+    let g = Guidance::bone_lengths(r.rest(), r.parents(), sigma_p, 1.0)
+        .unwrap()
+        .expect("the test rig has bones");
+    let pairs = &g.bones.as_ref().unwrap().pairs;
+    assert_eq!(pairs.len(), r.parents().iter().flatten().count());
+    assert_eq!(g.last_moves, Some(diffusion::BONE_GUIDANCE_MOVES));
+    assert!(g.handles.is_empty());
+    // Off, and out of range.
+    assert!(
+        Guidance::bone_lengths(r.rest(), r.parents(), sigma_p, 0.0)
+            .unwrap()
+            .is_none()
+    );
+    for bad in [-1.0, f32::NAN, diffusion::MAX_BONE_GUIDANCE + 1.0] {
+        let e = Guidance::bone_lengths(r.rest(), r.parents(), sigma_p, bad).unwrap_err();
+        assert!(e.to_string().contains("bone_guidance"), "{e}");
+    }
 }
 
 #[test]

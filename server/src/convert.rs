@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use glam::{Quat, Vec3};
 use models::net::ModelMeta;
-use models::pose_space::{Handle, PoseOrLatent, SamplerSpec};
+use models::pose_space::{Handle, MAX_BONE_GUIDANCE, PoseOrLatent, SamplerSpec};
 use models::rig::{Rig, Trs};
 
 use crate::output::PoseOutputs;
@@ -80,6 +80,16 @@ pub fn sample(
         defaults.chunk_size.min(limits.max_count),
         limits.max_count,
     )?;
+    let bone_guidance = match msg.bone_guidance {
+        None => defaults.bone_guidance,
+        Some(s) if s.is_finite() && (0.0..=MAX_BONE_GUIDANCE).contains(&s) => s,
+        Some(s) => {
+            return Err(RequestError::invalid(
+                "bone_guidance",
+                format!("{s} is not in [0, {MAX_BONE_GUIDANCE}]"),
+            ));
+        }
+    };
     Ok(SampleReq {
         rig,
         count,
@@ -87,6 +97,7 @@ pub fn sample(
         sampler,
         output,
         chunk_size,
+        bone_guidance,
     })
 }
 
@@ -529,6 +540,7 @@ pub fn service_info(meta: &ModelMeta, limits: &Limits, defaults: &Defaults) -> p
             edit_strength: defaults.edit_strength,
             frames: u32_of(defaults.frames),
             chunk_size: u32_of(defaults.chunk_size),
+            bone_guidance: defaults.bone_guidance,
         }),
         server_version: env!("CARGO_PKG_VERSION").to_string(),
     }

@@ -116,6 +116,8 @@ pub struct Defaults {
     pub chunk_size: usize,
     /// Keyframe rate of output GLBs.
     pub glb_fps: f32,
+    /// Bone-length guidance strength of a Sample.
+    pub bone_guidance: f32,
 }
 
 impl Default for Defaults {
@@ -133,6 +135,7 @@ impl Default for Defaults {
             frames: 16,
             chunk_size: 32,
             glb_fps: 30.0,
+            bone_guidance: models::pose_space::DEFAULT_BONE_GUIDANCE,
         }
     }
 }
@@ -241,6 +244,8 @@ pub struct SampleReq {
     pub output: OutputSpec,
     /// SampleStream poses per chunk.
     pub chunk_size: usize,
+    /// Bone-length guidance strength (0 = the plain sampler).
+    pub bone_guidance: f32,
 }
 
 impl SampleReq {
@@ -250,6 +255,7 @@ impl SampleReq {
             count,
             seed,
             sampler: self.sampler,
+            bone_guidance: self.bone_guidance,
         }
     }
 }

@@ -33,6 +33,21 @@ async fn every_rpc_round_trips() {
     let limits = svc.limits.expect("limits");
     assert!(limits.max_count >= 2 && limits.max_steps >= 4);
     assert!(!svc.model.expect("model").name.is_empty());
+    let defaults = svc.defaults.expect("defaults");
+    assert_eq!(
+        defaults.bone_guidance,
+        models::pose_space::DEFAULT_BONE_GUIDANCE
+    );
+
+    // The bone-length guidance reaches the model: switching it off changes the poses.
+    let guided = client.sample(sample_req(&info.rig_id, 2, 3, 4)).await;
+    let mut plain = sample_req(&info.rig_id, 2, 3, 4);
+    plain.bone_guidance = Some(0.0);
+    let plain = client.sample(plain).await;
+    assert_ne!(
+        guided.expect("guided sample").poses,
+        plain.expect("plain sample").poses
+    );
 
     // Sample with every output.
     let mut req = sample_req(&info.rig_id, 2, 11, 4);

@@ -19,7 +19,7 @@ use candle_core::{DType, Device, Tensor};
 use clap::Parser;
 use glam::Vec3;
 use models::data::builder::NormalisedRig;
-use models::diffusion::{self, Sampler};
+use models::diffusion::{self, DEFAULT_BONE_GUIDANCE, Guidance, Sampler};
 use models::features::node_features;
 use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition, weights};
 use models::rig::{Rig, procedural};
@@ -129,6 +129,10 @@ fn rss_kib(field: &str) -> Option<u64> {
 
 /// A random tree: node i hangs under a random node among the previous four (long limbs with
 /// branches, like real skeletons).
+/// σ_P of a random-weight model's bone guidance (near the trained models' 0.116; it only
+/// scales the guidance's clip, not the work).
+const RANDOM_SIGMA_P: f32 = 0.1;
+
 fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let f = model.config().feature_dim;
@@ -245,11 +249,12 @@ fn main() -> Result<()> {
         std::env::set_var("CANDLE_NUM_THREADS", args.threads.to_string());
     }
     let device = Device::Cpu;
-    let (model, label) = match &args.weights {
+    let (model, sigma_p, label) = match &args.weights {
         Some(dir) => {
             let m =
                 weights::load_dir(dir, &device).with_context(|| format!("{}", dir.display()))?;
-            (m.model, format!("trained model {}", dir.display()))
+            let sigma_p = m.card.meta.sigma_p;
+            (m.model, sigma_p, format!("trained model {}", dir.display()))
         }
         None => {
             let cfg = DenoiserConfig {
@@ -262,6 +267,7 @@ fn main() -> Result<()> {
             };
             (
                 weights::random_model(&cfg, 1, &device)?,
+                RANDOM_SIGMA_P,
                 "random weights".to_string(),
             )
         }
@@ -327,6 +333,16 @@ fn main() -> Result<()> {
             Ok(())
         })
     };
+    // The shipped sampling: the same plan with the default bone-length guidance.
+    let bones = Guidance::bone_lengths(rig.rest(), rig.parents(), sigma_p, DEFAULT_BONE_GUIDANCE)?
+        .context("the bench rig has no bones")?;
+    let run_guided = |rows: usize, sampler: Sampler| -> Result<Stats> {
+        time(args.repeats, || {
+            let out = diffusion::guided(&model, &rig, rows, sampler, bones.clone(), 1, None)?;
+            std::hint::black_box(out);
+            Ok(())
+        })
+    };
     // One table row: wall and CPU-time rates against the GEMM's.
     let row = |first: String, poses: usize, steps: usize, s: &Stats| -> String {
         let flop = (fps * (poses * steps) as u64) as f64;
@@ -356,6 +372,17 @@ fn main() -> Result<()> {
     println!("{}", row("10 poses DDPM-100".into(), 10, 100, &ddpm));
     let ddim = run(10, ddim25)?;
     println!("{}", row("10 poses DDIM-25".into(), 10, 25, &ddim));
+    // FLOP columns count the plain forwards only; the guided moves' backward is extra work.
+    let ddpm_g = run_guided(10, Sampler::Ddpm)?;
+    println!(
+        "{}",
+        row("10 poses DDPM-100, bone guidance".into(), 10, 100, &ddpm_g)
+    );
+    let ddim_g = run_guided(10, ddim25)?;
+    println!(
+        "{}",
+        row("10 poses DDIM-25, bone guidance".into(), 10, 25, &ddim_g)
+    );
     if !args.latency_only {
         println!();
         println!("| batch, DDIM-25 {header}");

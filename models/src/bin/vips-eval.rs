@@ -55,6 +55,9 @@ struct Args {
     /// Guidance strength for edits.
     #[arg(long, default_value_t = 1.0)]
     strength: f32,
+    /// Bone-length guidance strength of the model's samples (0 = the plain sampler).
+    #[arg(long, default_value_t = models::pose_space::DEFAULT_BONE_GUIDANCE)]
+    bone_guidance: f32,
     /// Seed.
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -121,21 +124,6 @@ fn main() -> anyhow::Result<()> {
             })
             .collect();
         let seed = args.seed.wrapping_add(ri as u64);
-        let t0 = std::time::Instant::now();
-        let JobOutput::Poses { poses } = space.run(
-            &prepared,
-            JobRequest::Sample {
-                count: args.count,
-                seed,
-                sampler,
-            },
-        )?
-        else {
-            anyhow::bail!("sample returned no poses");
-        };
-        let sample_s = t0.elapsed().as_secs_f64();
-        let generated: Vec<Vec<[f32; 3]>> =
-            poses.iter().map(|p| prepared.nodes_normalised(p)).collect();
         let name = rec
             .path
             .rsplit('/')
@@ -143,7 +131,41 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or(&rec.path)
             .trim_end_matches(".glb")
             .to_string();
-        let scores = eval::score(&generated, &gt, &rest, &parents, seed)?;
+        // The model as shipped (with its bone-length guidance), then the plain sampler
+        // beside it so the guidance's effect stays visible.
+        let mut methods = vec![("vips", args.bone_guidance)];
+        if args.bone_guidance > 0.0 {
+            methods.push(("vips-plain", 0.0));
+        }
+        let mut scores = None;
+        for (method, bone_guidance) in methods {
+            let t0 = std::time::Instant::now();
+            let JobOutput::Poses { poses } = space.run(
+                &prepared,
+                JobRequest::Sample {
+                    count: args.count,
+                    seed,
+                    sampler,
+                    bone_guidance,
+                },
+            )?
+            else {
+                anyhow::bail!("sample returned no poses");
+            };
+            let sample_s = t0.elapsed().as_secs_f64();
+            let generated: Vec<Vec<[f32; 3]>> =
+                poses.iter().map(|p| prepared.nodes_normalised(p)).collect();
+            let s = eval::score(&generated, &gt, &rest, &parents, seed)?;
+            rows.push(EvalRow {
+                rig: name.clone(),
+                family: rec.family.clone(),
+                method: method.into(),
+                scores: s,
+                extra: vec![("sample_s".into(), sample_s)],
+            });
+            scores.get_or_insert(s);
+        }
+        let scores = scores.context("no method scored")?;
 
         // Inversion: invert up to 16 GT poses and re-sample them.
         let picks = eval::subsample(&gt, 16, seed);
@@ -233,13 +255,6 @@ fn main() -> anyhow::Result<()> {
             inv_err,
             mean_offset
         ));
-        rows.push(EvalRow {
-            rig: name.clone(),
-            family: rec.family.clone(),
-            method: "vips".into(),
-            scores,
-            extra: vec![("sample_s".into(), sample_s)],
-        });
         for (b, s) in eval::score_baselines(&rest, &parents, &gt, seed)? {
             rows.push(EvalRow {
                 rig: name.clone(),
@@ -250,7 +265,7 @@ fn main() -> anyhow::Result<()> {
             });
         }
         eprintln!(
-            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} vs ik {:.4} ({sample_s:.1} s)",
+            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} vs ik {:.4}",
             scores.fsd,
             scores.precision,
             scores.recall,
@@ -288,6 +303,14 @@ fn main() -> anyhow::Result<()> {
         args.count,
         started.elapsed().as_secs_f64()
     )?;
+    if args.bone_guidance > 0.0 {
+        writeln!(
+            md,
+            "Model rows: `vips` samples with bone-length guidance of strength {} over the last \
+             moves (the service default); `vips-plain` is the plain sampler from the same seeds.\n",
+            args.bone_guidance
+        )?;
+    }
     md.push_str(&eval::markdown_table(&rows));
     writeln!(
         md,

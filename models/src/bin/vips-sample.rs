@@ -11,7 +11,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use models::pose_json::PoseJson;
-use models::pose_space::{JobOutput, JobRequest, PoseSpace, SamplerSpec};
+use models::pose_space::{DEFAULT_BONE_GUIDANCE, JobOutput, JobRequest, PoseSpace, SamplerSpec};
 use models::rig::import::{ImportOptions, import_rig};
 
 /// Command-line options.
@@ -35,6 +35,9 @@ struct Args {
     /// DDIM eta.
     #[arg(long, default_value_t = 0.0)]
     eta: f32,
+    /// Bone-length guidance strength over the last steps (0 = the plain sampler)
+    #[arg(long, default_value_t = DEFAULT_BONE_GUIDANCE)]
+    bone_guidance: f32,
     /// Model folder (model.safetensors + model.json); the embedded default when absent.
     #[arg(long)]
     model: Option<PathBuf>,
@@ -75,6 +78,7 @@ fn main() -> anyhow::Result<()> {
             count: args.count,
             seed: args.seed,
             sampler,
+            bone_guidance: args.bone_guidance,
         },
     )?;
     let JobOutput::Poses { poses } = out else {

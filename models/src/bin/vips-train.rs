@@ -42,6 +42,9 @@ struct Args {
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// AdamW decoupled weight decay (per unit learning rate).
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
     /// Rows per batch.
     #[arg(long, default_value_t = 32)]
     batch: usize,
@@ -210,6 +213,10 @@ fn main() -> anyhow::Result<()> {
     cfg.optim.total = args.steps;
     cfg.optim.warmup = args.warmup;
     cfg.optim.lr = args.lr;
+    if !(args.weight_decay.is_finite() && (0.0..1.0).contains(&args.weight_decay)) {
+        anyhow::bail!("--weight-decay {} is not in [0, 1)", args.weight_decay);
+    }
+    cfg.optim.weight_decay = args.weight_decay;
     cfg.bone_weight = args.bone_weight;
     cfg.augment.proportions = args.proportions;
     cfg.augment.drop_leaves = args.topology;

@@ -71,6 +71,25 @@ pub struct RigRecord {
     pub offsets: Vec<Vec<[f32; 3]>>,
 }
 
+impl RigRecord {
+    /// This rig prepared for `model`: its node features, normalised with the stats of the
+    /// model's card, with its rest pose and parents. Diagnostics use it to run a model on the
+    /// cached dataset without re-importing the GLB.
+    pub fn prepare(
+        &self,
+        model: &crate::net::weights::LoadedModel,
+    ) -> Result<crate::net::PreparedRig, crate::net::NetError> {
+        let rest: Vec<Vec3> = self.rest.iter().map(|p| Vec3::from_array(*p)).collect();
+        let feats = crate::features::node_features(&rest, &self.parents, self.mesh.as_deref())
+            .iter()
+            .map(|f| model.card.meta.normalise_features(f))
+            .collect::<Result<Vec<_>, _>>()?;
+        let cond =
+            crate::net::RigCondition::new(&self.rest, &feats, &self.parents, model.model.device())?;
+        model.model.prepare(&cond)
+    }
+}
+
 /// What happened to each file and clip while building.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct BuildReport {

@@ -221,6 +221,17 @@ impl Job {
         &self.rig
     }
 
+    /// Whether this job's current move runs under guidance (it has guidance, and the move is
+    /// within the guidance's `last_moves`).
+    fn guided_now(&self) -> bool {
+        match &self.guidance {
+            Some(g) if !self.is_done() => g
+                .last_moves
+                .is_none_or(|k| self.cursor + k >= self.moves.len()),
+            _ => false,
+        }
+    }
+
     fn current(&self) -> Option<(Move, Coeffs)> {
         Some((
             *self.moves.get(self.cursor)?,
@@ -250,7 +261,7 @@ pub fn step_jobs(
     let guided: Vec<usize> = active
         .iter()
         .copied()
-        .filter(|&i| jobs[i].guidance.is_some())
+        .filter(|&i| jobs[i].guided_now())
         .collect();
     let guided_inputs = if guided.is_empty() {
         Vec::new()

@@ -52,6 +52,28 @@ pub struct BoneTerm {
     pub sigma_p: f32,
 }
 
+/// The bone-length guidance strength of plain sampling when the caller does not choose one.
+///
+/// The last sampling step is the network's x̂0 from a pose that still carries the lowest
+/// level's noise, and most of that noise's bone-length error passes through the network
+/// (`models/examples/last_step_check.rs`). Guiding the last moves towards the rest bone
+/// lengths, with the gradient through the network (DESIGN.md §4), removes most of it: on the
+/// dev split the raw bone-length error falls from 3.7 % to 2.2 % (DDPM-100) and from 4.0 % to
+/// 2.2 % (DDIM-25), with the FSD unchanged (`models/MODEL_CARD.md`).
+pub const DEFAULT_BONE_GUIDANCE: f32 = 1.0;
+
+/// The largest bone-length guidance strength accepted.
+pub const MAX_BONE_GUIDANCE: f32 = 8.0;
+
+/// Bone-length guidance of plain sampling runs on this many moves at the end of the plan.
+pub const BONE_GUIDANCE_MOVES: usize = 3;
+
+/// Bone-length guidance displacement ≤ this × the unguided update (the Motion Modes clip).
+const BONE_GUIDANCE_MAX_RATIO: f32 = 2.0;
+
+/// Bones shorter than this (normalised units) are not kept by [`Guidance::bone_lengths`].
+const MIN_BONE_LENGTH: f32 = 1e-6;
+
 /// A guidance specification for one job (applies to each of its rows).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Guidance {
@@ -68,9 +90,55 @@ pub struct Guidance {
     /// the body to match them in the following steps, and the final pose meets them. Without
     /// it, the clipped gradient alone may stop short of a far target.
     pub impute: bool,
+    /// Guide only the last this many moves of the plan (every move when `None`). Bone-length
+    /// guidance of plain sampling needs only the last low-noise moves, where the leftover
+    /// noise would otherwise pass through to the pose; each guided move costs a forward and a
+    /// backward more. Counting moves, not timesteps, keeps coarse DDIM plans guided too.
+    pub last_moves: Option<usize>,
 }
 
 impl Guidance {
+    /// Bone-length guidance of plain sampling at `strength` (0..=[`MAX_BONE_GUIDANCE`]) over
+    /// the last [`BONE_GUIDANCE_MOVES`] moves: it keeps every (node, parent) bone of non-zero
+    /// rest length. `None` when `strength` is 0 or the rig has no such bone.
+    pub fn bone_lengths(
+        rest: &[[f32; 3]],
+        parents: &[Option<usize>],
+        sigma_p: f32,
+        strength: f32,
+    ) -> Result<Option<Guidance>, DiffusionError> {
+        if !(strength.is_finite() && (0.0..=MAX_BONE_GUIDANCE).contains(&strength)) {
+            return Err(DiffusionError::Input {
+                field: "bone_guidance",
+                msg: format!("{strength} is not in [0, {MAX_BONE_GUIDANCE}]"),
+            });
+        }
+        let pairs: Vec<(usize, usize)> = parents
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| p.map(|p| (i, p)))
+            .filter(|&(i, p)| match (rest.get(i), rest.get(p)) {
+                (Some(a), Some(b)) => dist(a, b) > MIN_BONE_LENGTH,
+                _ => false,
+            })
+            .collect();
+        if strength == 0.0 || pairs.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(Guidance {
+            handles: Vec::new(),
+            bones: Some(BoneTerm {
+                pairs,
+                weight: 1.0,
+                sigma_p,
+            }),
+            scale: strength,
+            max_ratio: BONE_GUIDANCE_MAX_RATIO,
+            impute: false,
+            last_moves: Some(BONE_GUIDANCE_MOVES),
+        }))
+    }
+
     /// Checks the spec against a rig of `n` nodes with the given rest positions.
     pub fn validate(&self, rest: &[[f32; 3]]) -> Result<(), DiffusionError> {
         let n = rest.len();

@@ -12,7 +12,9 @@ pub mod schedule;
 pub mod step;
 
 pub use engine::{Job, JobKind, JobSpec, MAX_ROWS, Sampler, step_jobs};
-pub use guidance::{BoneTerm, Guidance, Handle};
+pub use guidance::{
+    BONE_GUIDANCE_MOVES, BoneTerm, DEFAULT_BONE_GUIDANCE, Guidance, Handle, MAX_BONE_GUIDANCE,
+};
 pub use sample::{decode, guided, interpolate, invert, run_to_completion, sample, slerp};
 pub use schedule::{Schedule, ScheduleError};
 pub use step::{Coeffs, Move};

@@ -72,6 +72,7 @@ pub fn sample_req(rig: &str, count: u32, seed: u64, steps: u32) -> pb::SampleReq
         eta: 0.0,
         output: None,
         chunk_size: 0,
+        bone_guidance: None,
     }
 }
 
