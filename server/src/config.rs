@@ -47,7 +47,8 @@ pub struct Config {
     #[arg(long, env = "VIPS_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_message_bytes: usize,
 
-    /// Rows (poses being denoised) per model step; jobs beyond wait for the next free slot.
+    /// Rows (poses being denoised) per model step. The model thread runs up to 4 steps' worth
+    /// of rows, round-robin; jobs beyond wait in the queue, in order.
     #[arg(long, env = "VIPS_MAX_BATCH_ROWS", default_value_t = 64)]
     pub max_batch_rows: usize,
 

@@ -1,7 +1,12 @@
 //! The model thread: one std thread owns every call into the model. A queue feeds it; jobs join
-//! the running batch between denoising steps (continuous batching at step granularity); each
+//! the running set between denoising steps (continuous batching at step granularity); each
 //! request gets its result on its own oneshot channel. Between steps the thread drops jobs whose
 //! caller went away (cancellation) and fails jobs past their deadline, so neither uses model time.
+//!
+//! The running set holds up to [`RUNNING_BATCHES`] steps' worth of rows, and each step runs the
+//! next `max_batch_rows` of them, round-robin. So a job larger than one step, or a batch full of
+//! long jobs, delays a newcomer by a few steps rather than by its whole run (no head-of-line
+//! blocking), while the running set stays small enough that an overload still queues in order.
 
 use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -51,10 +56,14 @@ pub struct JobDone {
     pub inference: Duration,
 }
 
+/// Steps' worth of rows (`max_batch_rows` each) the running set holds; a job counts at most
+/// one step's rows, since it takes one slot of a round however large it is.
+pub const RUNNING_BATCHES: usize = 4;
+
 /// Worker tuning.
 #[derive(Clone, Debug)]
 pub struct WorkerConfig {
-    /// Most rows per model step; a job larger than this runs alone.
+    /// Most rows per model step; a job larger than this takes a step of its own.
     pub max_batch_rows: usize,
     /// Warmup sample: poses.
     pub warmup_count: usize,
@@ -371,12 +380,23 @@ impl ModelThread {
             .collect();
     }
 
-    /// Moves queued jobs into the batch, in order, while they fit the row cap.
+    /// The rows a job counts towards the running set's bound: one step's at most.
+    fn slot_rows(&self, job: &PoseJob) -> usize {
+        job.rows().min(self.config.max_batch_rows)
+    }
+
+    /// Moves queued jobs into the running set, in order, while they fit its bound
+    /// ([`RUNNING_BATCHES`] steps' worth of rows).
     fn admit(&mut self) {
-        let mut rows: usize = self.running.iter().map(|r| r.queued.job.rows()).sum();
+        let bound = RUNNING_BATCHES * self.config.max_batch_rows;
+        let mut rows: usize = self
+            .running
+            .iter()
+            .map(|r| self.slot_rows(&r.queued.job))
+            .sum();
         while let Some(next) = self.queue.front() {
-            let r = next.job.rows();
-            if !self.running.is_empty() && rows + r > self.config.max_batch_rows {
+            let r = self.slot_rows(&next.job);
+            if !self.running.is_empty() && rows + r > bound {
                 break;
             }
             let Some(q) = self.queue.pop_front() else {
@@ -395,15 +415,33 @@ impl ModelThread {
         self.metrics.queue_depth.set(self.queue.len() as i64);
     }
 
+    /// How many jobs from the front of the running set the next step takes: as many as fit
+    /// `max_batch_rows`, and at least one.
+    fn turn(&self) -> (usize, usize) {
+        let (mut jobs, mut rows) = (0, 0);
+        for r in &self.running {
+            let n = r.queued.job.rows();
+            if jobs > 0 && rows + n > self.config.max_batch_rows {
+                break;
+            }
+            jobs += 1;
+            rows += n;
+        }
+        (jobs, rows)
+    }
+
+    /// Steps the jobs of this turn, then moves them to the back so the others go next.
     fn step(&mut self) {
-        let rows: usize = self.running.iter().map(|r| r.queued.job.rows()).sum();
+        let (taken, rows) = self.turn();
         self.metrics.batch_rows.observe(rows as f64);
-        self.metrics.batch_jobs.observe(self.running.len() as f64);
+        self.metrics.batch_jobs.observe(taken as f64);
         let start = Instant::now();
         let result = {
             let space = &self.space;
-            let mut jobs: Vec<&mut PoseJob> =
-                self.running.iter_mut().map(|r| &mut r.queued.job).collect();
+            let mut jobs: Vec<&mut PoseJob> = self.running[..taken]
+                .iter_mut()
+                .map(|r| &mut r.queued.job)
+                .collect();
             guarded(|| space.step(&mut jobs))
         };
         self.metrics
@@ -411,15 +449,17 @@ impl ModelThread {
             .observe(start.elapsed().as_secs_f64());
         if let Err(e) = result {
             // A failed step leaves every job in the batch in an unknown state: fail them all.
-            tracing::error!(error = %e, jobs = self.running.len(), "model step failed");
+            tracing::error!(error = %e, jobs = taken, "model step failed");
             let msg = e.to_string();
-            for r in self.running.drain(..) {
+            for r in self.running.drain(..taken) {
                 let _ = r
                     .queued
                     .reply
                     .send(Err(WorkerError::Model(ModelError::Internal(msg.clone()))));
             }
+            return;
         }
+        self.running.rotate_left(taken);
     }
 
     fn finish(&mut self) {

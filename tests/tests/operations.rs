@@ -45,6 +45,44 @@ async fn deadlines_stop_work_between_steps() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_large_job_does_not_block_a_small_one() {
+    // A job four times the step size, over every diffusion step, then a one-pose request:
+    // the small one must finish while the large one is still running, not after it.
+    let mut cfg = config();
+    cfg.max_batch_rows = 4;
+    let (server, client) = start(cfg).await;
+    let info = client.upload_glb(biped()).await.expect("upload");
+    let mut large = sample_req(&info.rig_id, 16, 0, 0);
+    large.sampler = pb::Sampler::Ddpm as i32;
+    let c = client.clone();
+    let large = tokio::spawn(async move {
+        let r = c.sample(large).await;
+        (r, Instant::now())
+    });
+    wait_until("the large job starts", 10, || {
+        server.metrics.batch_rows.get_sample_count() > 0
+    })
+    .await;
+    let small = client.sample(sample_req(&info.rig_id, 1, 0, 4)).await;
+    let small_done = Instant::now();
+    let steps_then = server.metrics.step_seconds.get_sample_count();
+    small.expect("small request");
+    let (large, large_done) = large.await.expect("join");
+    large.expect("large request");
+    assert!(
+        small_done < large_done,
+        "the small request waited for the large one"
+    );
+    // The large job still had most of its 100 steps to run when the small one was done.
+    let steps_after = server.metrics.step_seconds.get_sample_count() - steps_then;
+    assert!(
+        steps_after > 50,
+        "only {steps_after} steps after the small request"
+    );
+    server.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancelled_requests_leave_the_batch() {
     let (server, client) = start(config()).await;
     let info = client.upload_glb(biped()).await.expect("upload");
