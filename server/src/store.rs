@@ -148,6 +148,7 @@ impl RigStore {
                 // A damaged file is as good as no file: drop it and let the client re-upload.
                 tracing::warn!(error = %e, file = %file.display(), "dropping unreadable persisted rig");
                 let _ = std::fs::remove_file(&file);
+                remove_name_sidecar(&file);
                 self.metrics.cache.with_label_values(&["miss"]).inc();
                 return Err(RequestError::RigNotFound {
                     field: field.to_string(),
@@ -188,7 +189,7 @@ impl RigStore {
         self.metrics.cache.with_label_values(&["insert"]).inc();
         if let Some(dir) = self.dir.clone() {
             let payload = match &source {
-                Source::Glb(b) => Payload::Glb(b.clone()),
+                Source::Glb(b) => Payload::Glb(b.clone(), rig.name.clone()),
                 Source::Structured => Payload::Json(
                     serde_json::to_vec(&rig)
                         .map_err(|e| StoreError::Task(format!("serialising the rig: {e}")))?,
@@ -263,8 +264,18 @@ impl RigStore {
 }
 
 enum Payload {
-    Glb(Arc<[u8]>),
+    /// GLB bytes and the rig's display name (which the bytes cannot carry: it is the upload's
+    /// `name`, not part of the file).
+    Glb(Arc<[u8]>, String),
     Json(Vec<u8>),
+}
+
+/// Largest display-name sidecar read back (the edge caps names far below this).
+const MAX_NAME_FILE_BYTES: u64 = 4096;
+
+/// The sidecar file holding a persisted GLB rig's display name.
+fn name_path(dir: &Path, id: &str) -> PathBuf {
+    dir.join(format!("{id}.name"))
 }
 
 /// Imports GLB bytes and checks the rig against the server's limits.
@@ -319,8 +330,13 @@ fn load_persisted(path: &Path, is_glb: bool, id: &str, limits: &Limits) -> Resul
         reason,
     };
     let rig = if is_glb {
-        // The display name is not part of the id.
-        import_checked("rig", &bytes, "rig", limits).map_err(|e| corrupt(e.to_string()))?
+        // The display name is not part of the id or the file: it comes from the sidecar.
+        let name = path
+            .parent()
+            .map(|dir| name_path(dir, id))
+            .and_then(|p| read_small(&p, MAX_NAME_FILE_BYTES))
+            .unwrap_or_else(|| "rig".to_string());
+        import_checked("rig", &bytes, &name, limits).map_err(|e| corrupt(e.to_string()))?
     } else {
         serde_json::from_slice::<Rig>(&bytes).map_err(|e| corrupt(e.to_string()))?
     };
@@ -331,9 +347,18 @@ fn load_persisted(path: &Path, is_glb: bool, id: &str, limits: &Limits) -> Resul
     Ok(rig)
 }
 
+/// A UTF-8 file of at most `max` bytes, or `None` (missing, too large or unreadable).
+fn read_small(path: &Path, max: u64) -> Option<String> {
+    let meta = std::fs::metadata(path).ok()?;
+    if meta.len() > max {
+        return None;
+    }
+    std::fs::read_to_string(path).ok()
+}
+
 fn persist(dir: &Path, id: &str, payload: Payload, disk_limit: u64) -> Result<(), StoreError> {
     let (name, bytes): (String, &[u8]) = match &payload {
-        Payload::Glb(b) => (format!("{id}.glb"), b),
+        Payload::Glb(b, _) => (format!("{id}.glb"), b),
         Payload::Json(b) => (format!("{id}.rig.json"), b),
     };
     let path = dir.join(&name);
@@ -344,6 +369,11 @@ fn persist(dir: &Path, id: &str, payload: Payload, disk_limit: u64) -> Result<()
         let path = path.to_path_buf();
         move |source| StoreError::Io { path, source }
     };
+    if let Payload::Glb(_, display) = &payload {
+        // Before the rig file, so a rig on disk never lacks its name.
+        let p = name_path(dir, id);
+        std::fs::write(&p, display).map_err(io(&p))?;
+    }
     // Write then rename, so a crash never leaves a half-written rig under its final name.
     // Unique per write: two uploads of the same rig may persist at the same time.
     static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -352,6 +382,18 @@ fn persist(dir: &Path, id: &str, payload: Payload, disk_limit: u64) -> Result<()
     std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
     std::fs::rename(&tmp, &path).map_err(io(&path))?;
     enforce_disk_limit(dir, &path, disk_limit).map_err(io(dir))
+}
+
+/// Removes the display-name sidecar of the persisted GLB rig at `rig_file`, if any.
+fn remove_name_sidecar(rig_file: &Path) {
+    if let Some(stem) = rig_file
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_suffix(".glb"))
+    {
+        // A leftover sidecar is harmless (a few bytes, overwritten on the next upload).
+        let _ = std::fs::remove_file(rig_file.with_file_name(format!("{stem}.name")));
+    }
 }
 
 /// Deletes the oldest persisted rigs (by modification time) until the directory fits.
@@ -378,6 +420,7 @@ fn enforce_disk_limit(dir: &Path, keep: &Path, limit: u64) -> std::io::Result<()
             continue;
         }
         std::fs::remove_file(&path)?;
+        remove_name_sidecar(&path);
         total -= len;
     }
     Ok(())
@@ -502,6 +545,11 @@ mod tests {
             .collect();
         // `a` is kept (just written), `b` is the oldest other file and goes.
         assert_eq!(left, [true, false, true, true]);
+        // An evicted GLB takes its name sidecar with it.
+        std::fs::write(dir.path().join("c.name"), b"c").unwrap();
+        enforce_disk_limit(dir.path(), &dir.path().join("a.glb"), 100).unwrap();
+        assert!(!dir.path().join("c.glb").exists());
+        assert!(!dir.path().join("c.name").exists());
     }
 
     #[test]
@@ -513,13 +561,20 @@ mod tests {
         persist(
             dir.path(),
             &id,
-            Payload::Glb(Arc::from(good.clone())),
+            Payload::Glb(Arc::from(good.clone()), "my snake".into()),
             u64::MAX,
         )
         .unwrap();
         let path = dir.path().join(format!("{id}.glb"));
         let back = load_persisted(&path, true, &id, &limits()).unwrap();
         assert_eq!(back.content_id(), id);
+        assert_eq!(back.name, "my snake", "the display name survives a reload");
+        // Without its sidecar the rig still loads, under the default name.
+        std::fs::remove_file(name_path(dir.path(), &id)).unwrap();
+        assert_eq!(
+            load_persisted(&path, true, &id, &limits()).unwrap().name,
+            "rig"
+        );
         // Another rig under this id is refused.
         let other = glb(Creature::Biped, 2).unwrap();
         std::fs::write(&path, &other).unwrap();
