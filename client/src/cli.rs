@@ -275,6 +275,10 @@ struct LoadTestArgs {
     /// Interpolation frames.
     #[arg(long, default_value_t = 8)]
     frames: u32,
+    /// Sample's bone-length guidance strength (unset = the server default; 0 = the plain
+    /// sampler).
+    #[arg(long)]
+    bone_guidance: Option<f32>,
     /// Requests sent (and discarded) before measuring.
     #[arg(long, default_value_t = 0)]
     warmup: u64,
@@ -688,6 +692,7 @@ async fn load_test(client: &Client, a: LoadTestArgs) -> Result<i32, CliError> {
         ddpm: a.sampler == SamplerArg::Ddpm,
         steps: a.steps,
         frames: a.frames,
+        bone_guidance: a.bone_guidance,
     };
     let mut test = LoadTest {
         mode,

@@ -110,6 +110,8 @@ pub struct Shapes {
     pub steps: u32,
     /// Interpolation frames.
     pub frames: u32,
+    /// Sample's bone-length guidance strength (`None` = the server default).
+    pub bone_guidance: Option<f32>,
 }
 
 /// A load test.
@@ -322,7 +324,7 @@ impl Templates {
                 eta: 0.0,
                 output: None,
                 chunk_size: 0,
-                bone_guidance: None,
+                bone_guidance: s.bone_guidance,
             },
             edit: pb::ProjectEditRequest {
                 rig: rig_id(&rig.rig_id),

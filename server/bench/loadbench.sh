@@ -4,7 +4,7 @@
 #
 #   server/bench/loadbench.sh OUT_DIR [SCENARIO...]
 #
-# Scenarios: c1 c32 overload (default: all). Needs `cargo build --release -p vips-server
+# Scenarios: c1 c32 overload (default: all). LT_ARGS adds load-test flags to each. Needs `cargo build --release -p vips-server
 # -p vips-client --bins` first. RAYON_NUM_THREADS defaults to 2 (this machine's cores).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
@@ -38,7 +38,11 @@ stop_server() {
 }
 trap stop_server EXIT
 
-lt() { "$bin/vips" --endpoint "http://127.0.0.1:$port" load-test --rig "$rig" --server-pid "$server_pid" "$@"; }
+# LT_ARGS: extra load-test flags for every scenario, e.g. LT_ARGS="--bone-guidance 0".
+lt() {
+  # shellcheck disable=SC2086  # LT_ARGS is a list of flags
+  "$bin/vips" --endpoint "http://127.0.0.1:$port" load-test --rig "$rig" --server-pid "$server_pid" ${LT_ARGS:-} "$@"
+}
 
 for scenario in "${scenarios[@]}"; do
   echo "== $scenario"
