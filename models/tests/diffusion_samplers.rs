@@ -544,3 +544,46 @@ fn large_batches_are_sliced_without_changing_results() {
     let d = max_abs_diff(job.output().unwrap(), &direct);
     assert!(d < 1e-5, "sliced vs whole batch differ by {d}");
 }
+
+#[test]
+fn guided_batches_are_sliced_without_changing_results() {
+    // 45 rows × 10 nodes = 450 guided tokens: the engine takes the gradient in slices.
+    // Deterministic DDIM from a given start, so each row alone must give the same pose.
+    let m = model(8);
+    let r = rig(&m, 10, 9);
+    let (rows, n) = (45, 10);
+    let sampler = Sampler::Ddim { steps: 4, eta: 0.0 };
+    let spec = JobSpec {
+        kind: JobKind::Sample(sampler),
+        rows,
+        seed: 11,
+        start: None,
+    };
+    let start = Job::new(r.clone(), spec, m.schedule())
+        .unwrap()
+        .state()
+        .to_vec();
+    let g = handles();
+    let batch =
+        diffusion::guided(&m, &r, rows, sampler, g.clone(), 0, Some(start.clone())).unwrap();
+    let free = diffusion::guided(
+        &m,
+        &r,
+        rows,
+        sampler,
+        Guidance {
+            scale: 0.0,
+            ..g.clone()
+        },
+        0,
+        Some(start.clone()),
+    )
+    .unwrap();
+    assert!(max_abs_diff(&batch, &free) > 1e-3, "the guidance must act");
+    for row in [0, 21, 44] {
+        let one = start[row * n * 3..(row + 1) * n * 3].to_vec();
+        let alone = diffusion::guided(&m, &r, 1, sampler, g.clone(), 0, Some(one)).unwrap();
+        let d = max_abs_diff(&alone, &batch[row * n * 3..(row + 1) * n * 3]);
+        assert!(d < 1e-4, "row {row}: sliced batch vs alone differ by {d}");
+    }
+}

@@ -375,9 +375,16 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
     Ok((x, t, rows, jmax))
 }
 
-/// Below this many guided tokens (rows × Jmax) the differentiable forward and backward of a
-/// guided step run on one thread ([`crate::net::on_one_thread`]).
-const GUIDE_ONE_THREAD_TOKENS: usize = 512;
+/// Token budget of one differentiable slice of a guided step. The backward keeps every
+/// intermediate activation and its gradient alive, about 130 KB per token at the shipped size
+/// (a 256-pose guided batch of a 22-node rig peaked at 700 MB in one piece). Rows are
+/// independent and the energy is a sum over rows, so slices give the same gradient. Each
+/// slice runs on one thread ([`crate::net::on_one_thread`]): products this small lose more to
+/// cross-core hand-offs than they gain (an edit of one 22-node pose took 177 ms on two
+/// threads, 140 ms on one; 256 guided poses of it, one DDIM-25 sample, 1.58 s in one
+/// two-thread piece, 1.23 s in one-thread slices, and 1.47 s with two slices at a time on
+/// the two cores).
+const GUIDE_TOKENS: usize = 384;
 
 /// The network's x̂0 at `x` and the gradient of the guidance energy through it, both
 /// flattened `[B, Jmax, 3]`.
@@ -422,15 +429,17 @@ fn guide(
             });
         }
     }
-    let gradient = || energy_gradient(model, &rows, &x, &t, &grow, jmax);
-    // A few guided poses make small tensors, whose products candle would split across the
-    // cores; the hand-offs then cost more than the work (an edit of one 22-node pose took
-    // 177 ms on two threads, 140 ms on one). Larger guided batches keep the pool.
-    let (x0, grad) = if rows.len() * jmax < GUIDE_ONE_THREAD_TOKENS {
-        crate::net::on_one_thread(gradient)?
-    } else {
-        gradient()?
-    };
+    let per = (GUIDE_TOKENS / jmax).max(1);
+    let (mut x0, mut grad) = (Vec::with_capacity(x.elem_count()), Vec::new());
+    for start in (0..rows.len()).step_by(per) {
+        let len = per.min(rows.len() - start);
+        let (xs, ts) = (x.narrow(0, start, len)?, t.narrow(0, start, len)?);
+        let (rs, gs) = (&rows[start..start + len], &grow[start..start + len]);
+        let (x0s, grads) =
+            crate::net::on_one_thread(|| energy_gradient(model, rs, &xs, &ts, gs, jmax))?;
+        x0.extend(x0s);
+        grad.extend(grads);
+    }
 
     let mut out = Vec::with_capacity(gjobs.len());
     let mut row0 = 0;
