@@ -386,6 +386,23 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
 /// the two cores).
 const GUIDE_TOKENS: usize = 384;
 
+/// candle runs an element-wise op of at least this many elements on its own barrier pool of
+/// `CANDLE_NUM_THREADS` threads (`PAR_ELEMWISE_MIN` in candle-core 0.11's CPU backend), which
+/// a one-thread rayon pool does not contain; its spin-waits cost more than the split saves on
+/// a guided slice. Slices stay below it.
+const CANDLE_PAR_ELEMENTS: usize = 64 * 1024;
+
+/// Rows per differentiable slice of a guided step on rigs of `jmax` nodes: at most
+/// [`GUIDE_TOKENS`] tokens, and small enough that the widest activation (FFN hidden, the
+/// q/k/v projection, or the attention logits) stays under [`CANDLE_PAR_ELEMENTS`].
+fn guide_slice_rows(model: &Denoiser, jmax: usize) -> usize {
+    let c = model.config();
+    let widest_per_row = jmax * c.ffn.max(3 * c.d_model).max(c.heads * jmax);
+    (GUIDE_TOKENS / jmax)
+        .min((CANDLE_PAR_ELEMENTS - 1) / widest_per_row.max(1))
+        .max(1)
+}
+
 /// The network's x̂0 at `x` and the gradient of the guidance energy through it, both
 /// flattened `[B, Jmax, 3]`.
 fn energy_gradient(
@@ -429,7 +446,7 @@ fn guide(
             });
         }
     }
-    let per = (GUIDE_TOKENS / jmax).max(1);
+    let per = guide_slice_rows(model, jmax);
     let (mut x0, mut grad) = (Vec::with_capacity(x.elem_count()), Vec::new());
     for start in (0..rows.len()).step_by(per) {
         let len = per.min(rows.len() - start);
