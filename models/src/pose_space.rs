@@ -674,7 +674,12 @@ impl PoseSpace {
                 }
                 let guidance = Guidance {
                     handles: gh,
-                    bones: None,
+                    bones: diffusion::BoneTerm::rest_bones(
+                        rig.net.rest(),
+                        rig.net.parents(),
+                        sigma,
+                        EDIT_BONE_WEIGHT,
+                    ),
                     scale: strength,
                     max_ratio: EDIT_MAX_RATIO,
                     impute: true,
@@ -905,6 +910,12 @@ impl PoseSpace {
 /// Guidance may move a row at most this many times its unguided update per step (Motion
 /// Modes-style clipping).
 const EDIT_MAX_RATIO: f32 = 2.0;
+
+/// Weight of the bone-length term in an edit's energy (DESIGN.md §4's optional term), beside
+/// the handles' weight 1. On the dev split it lowers the error of the unconstrained joints
+/// from 0.0480 to 0.0472 and makes ProjectEdit beat FABRIK on 10 of 13 rigs instead of 7;
+/// weights 3 and 10 gave 0.0473 and 0.0475 (`models/MODEL_CARD.md`, "Edits").
+const EDIT_BONE_WEIGHT: f32 = 1.0;
 
 /// The bone-length guidance strength of a Sample when the caller does not choose one, and
 /// the largest accepted (see [`diffusion::DEFAULT_BONE_GUIDANCE`]).

@@ -74,6 +74,32 @@ const BONE_GUIDANCE_MAX_RATIO: f32 = 2.0;
 /// Bones shorter than this (normalised units) are not kept by [`Guidance::bone_lengths`].
 const MIN_BONE_LENGTH: f32 = 1e-6;
 
+impl BoneTerm {
+    /// The term that keeps every (node, parent) bone of non-zero rest length, at `weight`;
+    /// `None` when the rig has no such bone.
+    pub fn rest_bones(
+        rest: &[[f32; 3]],
+        parents: &[Option<usize>],
+        sigma_p: f32,
+        weight: f32,
+    ) -> Option<BoneTerm> {
+        let pairs: Vec<(usize, usize)> = parents
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| p.map(|p| (i, p)))
+            .filter(|&(i, p)| match (rest.get(i), rest.get(p)) {
+                (Some(a), Some(b)) => dist(a, b) > MIN_BONE_LENGTH,
+                _ => false,
+            })
+            .collect();
+        (!pairs.is_empty()).then_some(BoneTerm {
+            pairs,
+            weight,
+            sigma_p,
+        })
+    }
+}
+
 /// A guidance specification for one job (applies to each of its rows).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Guidance {
@@ -113,25 +139,15 @@ impl Guidance {
                 msg: format!("{strength} is not in [0, {MAX_BONE_GUIDANCE}]"),
             });
         }
-        let pairs: Vec<(usize, usize)> = parents
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| p.map(|p| (i, p)))
-            .filter(|&(i, p)| match (rest.get(i), rest.get(p)) {
-                (Some(a), Some(b)) => dist(a, b) > MIN_BONE_LENGTH,
-                _ => false,
-            })
-            .collect();
-        if strength == 0.0 || pairs.is_empty() {
+        let Some(bones) = BoneTerm::rest_bones(rest, parents, sigma_p, 1.0) else {
+            return Ok(None);
+        };
+        if strength == 0.0 {
             return Ok(None);
         }
         Ok(Some(Guidance {
             handles: Vec::new(),
-            bones: Some(BoneTerm {
-                pairs,
-                weight: 1.0,
-                sigma_p,
-            }),
+            bones: Some(bones),
             scale: strength,
             max_ratio: BONE_GUIDANCE_MAX_RATIO,
             impute: false,
