@@ -71,7 +71,7 @@ pub const BONE_GUIDANCE_MOVES: usize = 3;
 /// Bone-length guidance displacement ≤ this × the unguided update (the Motion Modes clip).
 const BONE_GUIDANCE_MAX_RATIO: f32 = 2.0;
 
-/// Bones shorter than this (normalised units) are not kept by [`Guidance::bone_lengths`].
+/// Bones shorter than this (normalised units) are not kept by [`BoneTerm::rest_bones`].
 const MIN_BONE_LENGTH: f32 = 1e-6;
 
 impl BoneTerm {
@@ -139,20 +139,19 @@ impl Guidance {
                 msg: format!("{strength} is not in [0, {MAX_BONE_GUIDANCE}]"),
             });
         }
-        let Some(bones) = BoneTerm::rest_bones(rest, parents, sigma_p, 1.0) else {
-            return Ok(None);
-        };
         if strength == 0.0 {
             return Ok(None);
         }
-        Ok(Some(Guidance {
-            handles: Vec::new(),
-            bones: Some(bones),
-            scale: strength,
-            max_ratio: BONE_GUIDANCE_MAX_RATIO,
-            impute: false,
-            last_moves: Some(BONE_GUIDANCE_MOVES),
-        }))
+        Ok(
+            BoneTerm::rest_bones(rest, parents, sigma_p, 1.0).map(|bones| Guidance {
+                handles: Vec::new(),
+                bones: Some(bones),
+                scale: strength,
+                max_ratio: BONE_GUIDANCE_MAX_RATIO,
+                impute: false,
+                last_moves: Some(BONE_GUIDANCE_MOVES),
+            }),
+        )
     }
 
     /// Checks the spec against a rig of `n` nodes with the given rest positions.
