@@ -23,7 +23,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::data::builder::NormalisedRig;
 use crate::diffusion::{self, Guidance, Job, JobKind, JobSpec, Sampler, step_jobs};
-use crate::features::node_features;
+use crate::features::{NAME_DIM, model_features, name_features};
 use crate::net::{Denoiser, ModelMeta, PreparedRig, RigCondition, weights};
 use crate::rig::Rig;
 use crate::rig::kinematics::joint_positions_from_nodes;
@@ -459,7 +459,15 @@ impl PoseSpace {
             ));
         }
         let norm = NormalisedRig::new(&rig);
-        let raw = node_features(&norm.rest, &rig.node_parents, norm.mesh.as_deref());
+        let names: Vec<[f32; NAME_DIM]> =
+            rig.node_names().iter().map(|n| name_features(n)).collect();
+        let raw = model_features(
+            &norm.rest,
+            &rig.node_parents,
+            norm.mesh.as_deref(),
+            Some(&names),
+            self.meta.name_features,
+        );
         let feats = raw
             .iter()
             .map(|f| self.meta.normalise_features(f))

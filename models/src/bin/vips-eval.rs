@@ -68,6 +68,10 @@ struct Args {
     /// in-distribution check that separates under-fitting from poor generalisation).
     #[arg(long, default_value = "dev")]
     split: String,
+    /// Rename every joint "Bone.NNN" before the model sees the rig: how a model trained with
+    /// name features (`vips-train --names`) does on an unnamed rig, such as an auto-rig.
+    #[arg(long)]
+    strip_names: bool,
     /// Score at most this many rigs of the split (every `n/limit`-th, so families spread).
     #[arg(long)]
     limit: Option<usize>,
@@ -109,7 +113,13 @@ fn main() -> anyhow::Result<()> {
             skeleton_only_if_mesh_undecodable: true,
             ..ImportOptions::default()
         };
-        let rig = Arc::new(import_rig(&bytes, &rec.path, &opts).context(rec.path.clone())?);
+        let mut rig = import_rig(&bytes, &rec.path, &opts).context(rec.path.clone())?;
+        if args.strip_names {
+            for (k, j) in rig.joints.iter_mut().enumerate() {
+                j.name = format!("Bone.{k:03}");
+            }
+        }
+        let rig = Arc::new(rig);
         let prepared = space.prepare(rig.clone())?;
         let rest: Vec<[f32; 3]> = rec.rest.clone();
         let parents = rec.parents.clone();

@@ -106,6 +106,12 @@ struct Args {
     /// so the network can see and undo the last noise level's bone stretch.
     #[arg(long)]
     bone_input: bool,
+    /// Give the network every node's joint-name features (body-part words, side).
+    #[arg(long)]
+    names: bool,
+    /// With `--names`: probability per row of dropping the names, so unnamed rigs work too.
+    #[arg(long, default_value_t = 0.3)]
+    name_dropout: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -133,6 +139,7 @@ fn main() -> anyhow::Result<()> {
         ("--topology", args.topology),
         ("--tilt", args.tilt),
         ("--low-t-share", args.low_t_share),
+        ("--name-dropout", args.name_dropout),
     ] {
         anyhow::ensure!(
             (0.0..=1.0).contains(&p),
@@ -196,8 +203,11 @@ fn main() -> anyhow::Result<()> {
         include_dev: args.include_dev,
         mesh_dropout: args.mesh_dropout,
         feature_dropout: args.feature_dropout,
+        name_features: args.names,
+        name_dropout: args.name_dropout,
         ..TrainConfig::default()
     };
+    cfg.model.feature_dim = models::features::model_feature_dim(args.names);
     cfg.model.d_model = args.d;
     cfg.model.layers = args.layers;
     cfg.model.heads = args.heads;

@@ -6,7 +6,7 @@
 use glam::{Quat, Vec3};
 use rand::Rng;
 
-use crate::features::MESH_DIM;
+use crate::features::{MESH_DIM, NAME_DIM};
 
 /// One training example before features: a skeleton in the normalised frame and one frame's
 /// node offsets from rest.
@@ -18,6 +18,8 @@ pub struct Sample {
     pub parents: Vec<Option<usize>>,
     /// Mesh features per node, or `None` for a skeleton-only rig.
     pub mesh: Option<Vec<[f32; MESH_DIM]>>,
+    /// Joint-name features per node, or `None` when the rig's names are unknown or dropped.
+    pub names: Option<Vec<[f32; NAME_DIM]>>,
     /// The frame's offsets from rest, per node.
     pub offsets: Vec<Vec3>,
 }
@@ -119,18 +121,35 @@ pub fn drop_nodes(sample: &mut Sample, drop: &[bool]) {
         .map(|i| sample.parents[i].and_then(|p| new_index[p]))
         .collect();
     if let Some(mesh) = sample.mesh.as_mut() {
-        *mesh = mesh
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| keep(i))
-            .map(|(_, m)| *m)
-            .collect();
+        keep_rows(mesh, &keep);
     }
+    if let Some(names) = sample.names.as_mut() {
+        keep_rows(names, &keep);
+    }
+}
+
+/// Keeps the per-node rows whose index passes `keep`.
+fn keep_rows<T: Copy>(rows: &mut Vec<T>, keep: &impl Fn(&usize) -> bool) {
+    *rows = rows
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| keep(i))
+        .map(|(_, m)| *m)
+        .collect();
+}
+
+/// Inserts, at index `child`, the mean of the per-node rows of `parent` and `child`.
+fn insert_mean_row<const K: usize>(rows: &mut Vec<[f32; K]>, parent: usize, child: usize) {
+    let mut m = [0.0; K];
+    for (k, v) in m.iter_mut().enumerate() {
+        *v = 0.5 * (rows[parent][k] + rows[child][k]);
+    }
+    rows.insert(child, m);
 }
 
 /// Inserts a node halfway along the bone from `child`'s parent to `child`. The new node moves
 /// rigidly with that bone (its offset is the mean of both ends) and takes the mean of their mesh
-/// features. Does nothing for a root.
+/// and name features. Does nothing for a root.
 pub fn insert_mid_joint(sample: &mut Sample, child: usize) {
     let Some(parent) = sample.parents.get(child).copied().flatten() else {
         return;
@@ -146,11 +165,10 @@ pub fn insert_mid_joint(sample: &mut Sample, child: usize) {
     sample.rest.insert(child, rest);
     sample.offsets.insert(child, offset);
     if let Some(mesh) = sample.mesh.as_mut() {
-        let mut m = [0.0; MESH_DIM];
-        for (k, v) in m.iter_mut().enumerate() {
-            *v = 0.5 * (mesh[parent][k] + mesh[child][k]);
-        }
-        mesh.insert(child, m);
+        insert_mean_row(mesh, parent, child);
+    }
+    if let Some(names) = sample.names.as_mut() {
+        insert_mean_row(names, parent, child);
     }
 }
 
@@ -330,6 +348,12 @@ mod tests {
                 [3.0; MESH_DIM],
                 [5.0; MESH_DIM],
             ]),
+            names: Some(vec![
+                [0.0; NAME_DIM],
+                [1.0; NAME_DIM],
+                [0.0; NAME_DIM],
+                [7.0; NAME_DIM],
+            ]),
             offsets: vec![Vec3::ZERO, Vec3::X, Vec3::new(2.0, 0.0, 0.0), Vec3::Z],
         }
     }
@@ -342,6 +366,8 @@ mod tests {
         assert_eq!(s.rest[2], Vec3::new(0.0, 1.5, 0.0));
         assert_eq!(s.offsets[2], Vec3::new(1.5, 0.0, 0.0));
         assert_eq!(s.mesh.as_ref().unwrap()[2][0], 2.0);
+        assert_eq!(s.names.as_ref().unwrap()[2][0], 0.5);
+        assert_eq!(s.names.as_ref().unwrap().len(), 5);
         assert_eq!(s.rest[3], Vec3::new(0.0, 2.0, 0.0));
     }
 
@@ -352,6 +378,7 @@ mod tests {
         assert_eq!(s.parents, vec![None, Some(0), Some(0)]);
         assert_eq!(s.rest[2], Vec3::X);
         assert_eq!(s.mesh.as_ref().unwrap().len(), 3);
+        assert_eq!(s.names.as_ref().unwrap()[2][0], 7.0);
     }
 
     #[test]

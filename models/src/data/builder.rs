@@ -69,6 +69,9 @@ pub struct RigRecord {
     pub clips: Vec<ClipSpan>,
     /// Every kept frame as node offsets from rest, normalised frame (not yet divided by σ_P).
     pub offsets: Vec<Vec<[f32; 3]>>,
+    /// The glTF name of each model node's joint (empty in caches from before names).
+    #[serde(default)]
+    pub names: Vec<String>,
 }
 
 impl RigRecord {
@@ -80,13 +83,31 @@ impl RigRecord {
         model: &crate::net::weights::LoadedModel,
     ) -> Result<crate::net::PreparedRig, crate::net::NetError> {
         let rest: Vec<Vec3> = self.rest.iter().map(|p| Vec3::from_array(*p)).collect();
-        let feats = crate::features::node_features(&rest, &self.parents, self.mesh.as_deref())
-            .iter()
-            .map(|f| model.card.meta.normalise_features(f))
-            .collect::<Result<Vec<_>, _>>()?;
+        let names = self.name_features();
+        let feats = crate::features::model_features(
+            &rest,
+            &self.parents,
+            self.mesh.as_deref(),
+            names.as_deref(),
+            model.card.meta.name_features,
+        )
+        .iter()
+        .map(|f| model.card.meta.normalise_features(f))
+        .collect::<Result<Vec<_>, _>>()?;
         let cond =
             crate::net::RigCondition::new(&self.rest, &feats, &self.parents, model.model.device())?;
         model.model.prepare(&cond)
+    }
+
+    /// The [`crate::features::name_features`] of every node, or `None` when the record has no
+    /// names.
+    pub fn name_features(&self) -> Option<Vec<[f32; crate::features::NAME_DIM]>> {
+        (self.names.len() == self.rest.len() && !self.names.is_empty()).then(|| {
+            self.names
+                .iter()
+                .map(|n| crate::features::name_features(n))
+                .collect()
+        })
     }
 }
 
@@ -262,6 +283,7 @@ pub fn build_dataset(
             mesh: norm.mesh,
             clips,
             offsets,
+            names: rig.node_names(),
         });
     }
     add_procedural(&mut rigs, opts, &import_opts, &mut report)?;
@@ -318,6 +340,7 @@ fn add_procedural(
                 mesh: norm.mesh,
                 clips,
                 offsets,
+                names: rig.node_names(),
             });
         }
     }

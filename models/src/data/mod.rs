@@ -50,7 +50,7 @@ pub enum DataError {
 /// Revision of the dataset builder's output. Bump it whenever a change to import,
 /// normalisation, features or the builder changes what a rig turns into, so caches written
 /// before the change are rebuilt instead of reused.
-pub const BUILDER_REVISION: u32 = 2;
+pub const BUILDER_REVISION: u32 = 3;
 
 /// Loads the dataset for `rigs_dir` from the cache in `cache_dir`, building (and caching) it
 /// when the cache is missing, stale, or `rebuild` is set. The cache key covers the manifest's

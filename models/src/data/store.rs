@@ -182,6 +182,7 @@ mod tests {
                     vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
                     vec![[7.0; 3], [8.0; 3]],
                 ],
+                names: vec!["Hips".into(), "Spine".into()],
             }],
             sigma_p: 0.05,
             report: BuildReport::default(),

@@ -11,11 +11,13 @@
 //! others are yaw-invariant, which lets training rotate features instead of recomputing them.
 
 pub mod mesh;
+pub mod names;
 pub mod skeleton;
 
 use glam::{Quat, Vec3};
 
 pub use mesh::{MESH_DIM, mesh_features};
+pub use names::{NAME_DIM, name_features};
 pub use skeleton::{SKELETON_DIM, skeleton_features};
 
 /// Length of a node's feature vector: the mesh part followed by the skeleton part.
@@ -51,6 +53,33 @@ pub fn node_features(
             f
         })
         .collect()
+}
+
+/// The feature matrix a model takes: [`node_features`], followed, when `with_names` is set
+/// (a model trained with name features, [`crate::net::ModelMeta::name_features`]), by each
+/// node's [`name_features`] from `names` (zeros for every node when `names` is `None`).
+pub fn model_features(
+    rest: &[Vec3],
+    parents: &[Option<usize>],
+    mesh: Option<&[[f32; MESH_DIM]]>,
+    names: Option<&[[f32; NAME_DIM]]>,
+    with_names: bool,
+) -> Vec<Vec<f32>> {
+    let mut out = node_features(rest, parents, mesh);
+    if with_names {
+        for (i, f) in out.iter_mut().enumerate() {
+            match names.and_then(|n| n.get(i)) {
+                Some(n) => f.extend_from_slice(n),
+                None => f.extend_from_slice(&[0.0; NAME_DIM]),
+            }
+        }
+    }
+    out
+}
+
+/// The feature width of a model with or without name features.
+pub fn model_feature_dim(with_names: bool) -> usize {
+    FEATURE_DIM + if with_names { NAME_DIM } else { 0 }
 }
 
 /// Rotates the vector slots of feature vectors in place by `yaw` radians about +Y, matching a

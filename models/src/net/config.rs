@@ -253,6 +253,10 @@ pub struct ModelMeta {
     /// Free-form notes (data, split, wall time); empty when unknown.
     #[serde(default)]
     pub notes: String,
+    /// Whether the features end with the joint-name part
+    /// ([`crate::features::model_features`]). Absent (false) in cards from before names.
+    #[serde(default)]
+    pub name_features: bool,
 }
 
 impl ModelMeta {
@@ -266,6 +270,7 @@ impl ModelMeta {
             version: "0".into(),
             train_steps: 0,
             notes: String::new(),
+            name_features: false,
         }
     }
 

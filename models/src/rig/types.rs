@@ -168,6 +168,14 @@ impl Rig {
             .collect()
     }
 
+    /// The joint name of each model node, in node order.
+    pub fn node_names(&self) -> Vec<String> {
+        self.nodes
+            .iter()
+            .map(|&j| self.joints[j].name.clone())
+            .collect()
+    }
+
     /// Rest positions of every skin joint, in joint order.
     pub fn joint_rest_positions(&self) -> Vec<Vec3> {
         self.joints.iter().map(Joint::rest_position).collect()

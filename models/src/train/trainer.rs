@@ -22,7 +22,7 @@ use super::optim::{AdamW, AdamWConfig};
 use crate::data::augment::{AugmentOptions, Sample, augment};
 use crate::data::builder::{Dataset, RigRecord};
 use crate::data::split::Split;
-use crate::features::{FEATURE_DIM, node_features};
+use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
 use crate::net::{Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
 
 /// Errors of the trainer.
@@ -91,6 +91,15 @@ pub struct TrainConfig {
     /// How many of the lowest levels [`TrainConfig::low_t_share`] draws from.
     #[serde(default = "default_low_t_levels")]
     pub low_t_levels: u32,
+    /// Give the network each node's joint-name features ([`crate::features::names`]); the
+    /// model's `feature_dim` must then be [`model_feature_dim`]`(true)`. Older checkpoints
+    /// load as false.
+    #[serde(default)]
+    pub name_features: bool,
+    /// Probability per row of dropping the names (the row trains as an unnamed rig would
+    /// run: an auto-rig, or names in no known vocabulary). Older checkpoints load as 0.
+    #[serde(default)]
+    pub name_dropout: f32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -121,6 +130,8 @@ impl Default for TrainConfig {
             weight_cap: default_weight_cap(),
             low_t_share: 0.0,
             low_t_levels: default_low_t_levels(),
+            name_features: false,
+            name_dropout: 0.0,
             augment: AugmentOptions::default(),
         }
     }
@@ -137,14 +148,27 @@ fn default_low_t_levels() -> u32 {
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
-/// standard deviation floored so constant dimensions do not blow up).
-pub fn feature_stats<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> (Vec<f32>, Vec<f32>) {
-    let mut sum = [0f64; FEATURE_DIM];
-    let mut sq = [0f64; FEATURE_DIM];
+/// standard deviation floored so constant dimensions do not blow up), with or without the
+/// name part.
+pub fn feature_stats<'a>(
+    rigs: impl Iterator<Item = &'a RigRecord>,
+    with_names: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let dim = model_feature_dim(with_names);
+    let mut sum = vec![0f64; dim];
+    let mut sq = vec![0f64; dim];
     let mut n = 0f64;
     for r in rigs {
         let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
-        for f in node_features(&rest, &r.parents, r.mesh.as_deref()) {
+        let names = r.name_features();
+        let feats = model_features(
+            &rest,
+            &r.parents,
+            r.mesh.as_deref(),
+            names.as_deref(),
+            with_names,
+        );
+        for f in feats {
             for (k, v) in f.iter().enumerate() {
                 sum[k] += *v as f64;
                 sq[k] += (*v as f64).powi(2);
@@ -300,8 +324,16 @@ impl Trainer {
             by_family.entry(r.family.as_str()).or_default().push(i);
         }
         let families = by_family.into_values().collect();
-        let (feature_mean, feature_std) = feature_stats(rigs.iter());
-        let mut meta = ModelMeta::untrained(FEATURE_DIM);
+        let want = model_feature_dim(cfg.name_features);
+        if cfg.model.feature_dim != want {
+            return Err(TrainError::Data(format!(
+                "model.feature_dim is {}, the features have {want} values (name_features {})",
+                cfg.model.feature_dim, cfg.name_features
+            )));
+        }
+        let (feature_mean, feature_std) = feature_stats(rigs.iter(), cfg.name_features);
+        let mut meta = ModelMeta::untrained(want);
+        meta.name_features = cfg.name_features;
         meta.sigma_p = ds.sigma_p;
         meta.feature_mean = feature_mean;
         meta.feature_std = feature_std;
@@ -351,6 +383,11 @@ impl Trainer {
             rest: rig.rest.iter().map(|p| Vec3::from_array(*p)).collect(),
             parents: rig.parents.clone(),
             mesh: rig.mesh.clone(),
+            names: if self.cfg.name_features {
+                rig.name_features()
+            } else {
+                None
+            },
             offsets: rig.offsets[frame]
                 .iter()
                 .map(|p| Vec3::from_array(*p))
@@ -361,8 +398,18 @@ impl Trainer {
             if rng.random::<f32>() < self.cfg.mesh_dropout {
                 s.mesh = None;
             }
+            // Guarded so that runs without names draw the numbers they always drew.
+            if self.cfg.name_features && rng.random::<f32>() < self.cfg.name_dropout {
+                s.names = None;
+            }
         }
-        let raw = node_features(&s.rest, &s.parents, s.mesh.as_deref());
+        let raw = model_features(
+            &s.rest,
+            &s.parents,
+            s.mesh.as_deref(),
+            s.names.as_deref(),
+            self.cfg.name_features,
+        );
         let mut feats = Vec::with_capacity(raw.len());
         for f in &raw {
             let mut f = self.meta.normalise_features(f)?;

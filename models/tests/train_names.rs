@@ -1,0 +1,136 @@
+//! Training with joint-name features, end to end on the project's own procedural creatures:
+//! the trainer refuses a feature width that does not fit, a trained model's card says it
+//! takes names, its name statistics come from the data, and a node's name reaches the
+//! network when the model samples.
+
+use std::sync::Arc;
+
+use models::data::{BuildOptions, Dataset, build_dataset};
+use models::features::{NAME_DIM, model_feature_dim, names::KNOWN};
+use models::net::weights;
+use models::pose_space::{JobOutput, JobRequest, PoseSpace, SamplerSpec};
+use models::rig::procedural::{Creature, build};
+use models::train::{TrainConfig, Trainer};
+
+/// Every procedural creature once, built through the dataset builder with no files.
+fn procedural_dataset(dir: &std::path::Path) -> Dataset {
+    build_dataset(
+        dir,
+        &[],
+        &BuildOptions {
+            procedural_seeds: 1,
+            ..BuildOptions::default()
+        },
+    )
+    .unwrap()
+}
+
+fn tiny_config(names: bool) -> TrainConfig {
+    let mut cfg = TrainConfig {
+        batch: 4,
+        eval_every: 1000,
+        checkpoint_every: 1000,
+        name_features: names,
+        name_dropout: 0.3,
+        ..TrainConfig::default()
+    };
+    cfg.model.d_model = 16;
+    cfg.model.layers = 1;
+    cfg.model.heads = 2;
+    cfg.model.ffn = 16;
+    cfg.model.feature_dim = model_feature_dim(names);
+    cfg.optim.total = 4;
+    cfg.optim.warmup = 1;
+    cfg
+}
+
+#[test]
+fn a_model_trained_with_names_takes_them() {
+    let data = tempfile::tempdir().unwrap();
+    let ds = procedural_dataset(data.path());
+    assert!(ds.rigs.iter().all(|r| r.names.len() == r.rest.len()));
+
+    // A width that leaves the names out is refused by name.
+    let run = tempfile::tempdir().unwrap();
+    let mut bad = tiny_config(true);
+    bad.model.feature_dim = model_feature_dim(false);
+    let err = Trainer::new(&ds, bad, run.path()).err().expect("refused");
+    assert!(err.to_string().contains("feature_dim"), "{err}");
+
+    let mut t = Trainer::new(&ds, tiny_config(true), run.path()).unwrap();
+    for _ in 0..4 {
+        let (loss, _, _) = t.train_step().unwrap();
+        assert!(loss.is_finite());
+    }
+    let out = run.path().join("model");
+    t.export(&out, "test").unwrap();
+    let loaded = weights::load_dir(&out, &candle_core::Device::Cpu).unwrap();
+    let meta = &loaded.card.meta;
+    assert!(meta.name_features);
+    assert_eq!(loaded.model.config().feature_dim, model_feature_dim(true));
+    // The name part's statistics come from the creatures' names: nearly every node's name is
+    // recognised, so the KNOWN flag's mean is close to 1.
+    let known_mean = meta.feature_mean[model_feature_dim(false) + KNOWN];
+    assert!(known_mean > 0.8, "KNOWN mean {known_mean}");
+    assert_eq!(meta.feature_mean.len(), model_feature_dim(false) + NAME_DIM);
+
+    // Renaming every joint changes what the model samples from the same seed.
+    let space = PoseSpace::from_loaded(loaded).unwrap();
+    let named = build(Creature::Quadruped, 3).rig;
+    let mut unnamed = named.clone();
+    for (k, j) in unnamed.joints.iter_mut().enumerate() {
+        j.name = format!("Bone.{k:03}");
+    }
+    let sample = |rig: &models::rig::Rig| {
+        let prepared = space.prepare(Arc::new(rig.clone())).unwrap();
+        let req = JobRequest::Sample {
+            count: 2,
+            seed: 5,
+            sampler: SamplerSpec::Ddim { steps: 4, eta: 0.0 },
+            bone_guidance: 0.0,
+        };
+        match space.run(&prepared, req).unwrap() {
+            JobOutput::Poses { poses } => poses,
+            other => panic!("not poses: {other:?}"),
+        }
+    };
+    let (a, a2, b) = (sample(&named), sample(&named), sample(&unnamed));
+    assert_eq!(a, a2, "sampling is reproducible");
+    let diff = a
+        .iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(p, q)| p.distance(*q))
+        .fold(0f32, f32::max);
+    assert!(diff > 1e-6, "names made no difference ({diff})");
+}
+
+#[test]
+fn a_model_without_names_ignores_them() {
+    let data = tempfile::tempdir().unwrap();
+    let ds = procedural_dataset(data.path());
+    let run = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(&ds, tiny_config(false), run.path()).unwrap();
+    t.train_step().unwrap();
+    let out = run.path().join("model");
+    t.export(&out, "test").unwrap();
+    let loaded = weights::load_dir(&out, &candle_core::Device::Cpu).unwrap();
+    assert!(!loaded.card.meta.name_features);
+    let space = PoseSpace::from_loaded(loaded).unwrap();
+    let named = build(Creature::Biped, 1).rig;
+    let mut renamed = named.clone();
+    for j in &mut renamed.joints {
+        j.name = format!("{}_x", j.name.to_uppercase());
+    }
+    let run_one = |rig: &models::rig::Rig| {
+        let prepared = space.prepare(Arc::new(rig.clone())).unwrap();
+        let req = JobRequest::Sample {
+            count: 1,
+            seed: 2,
+            sampler: SamplerSpec::Ddim { steps: 3, eta: 0.0 },
+            bone_guidance: 0.0,
+        };
+        space.run(&prepared, req).unwrap()
+    };
+    assert_eq!(run_one(&named), run_one(&renamed));
+}
