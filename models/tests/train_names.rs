@@ -25,6 +25,26 @@ fn procedural_dataset(dir: &std::path::Path) -> Dataset {
     .unwrap()
 }
 
+/// `count` DDIM poses of `rig` from `seed`.
+fn sample(
+    space: &PoseSpace,
+    rig: &models::rig::Rig,
+    count: usize,
+    seed: u64,
+) -> Vec<Vec<glam::Vec3>> {
+    let prepared = space.prepare(Arc::new(rig.clone())).unwrap();
+    let req = JobRequest::Sample {
+        count,
+        seed,
+        sampler: SamplerSpec::Ddim { steps: 4, eta: 0.0 },
+        bone_guidance: 0.0,
+    };
+    match space.run(&prepared, req).unwrap() {
+        JobOutput::Poses { poses } => poses,
+        other => panic!("not poses: {other:?}"),
+    }
+}
+
 fn tiny_config(names: bool) -> TrainConfig {
     let mut cfg = TrainConfig {
         batch: 4,
@@ -81,20 +101,11 @@ fn a_model_trained_with_names_takes_them() {
     for (k, j) in unnamed.joints.iter_mut().enumerate() {
         j.name = format!("Bone.{k:03}");
     }
-    let sample = |rig: &models::rig::Rig| {
-        let prepared = space.prepare(Arc::new(rig.clone())).unwrap();
-        let req = JobRequest::Sample {
-            count: 2,
-            seed: 5,
-            sampler: SamplerSpec::Ddim { steps: 4, eta: 0.0 },
-            bone_guidance: 0.0,
-        };
-        match space.run(&prepared, req).unwrap() {
-            JobOutput::Poses { poses } => poses,
-            other => panic!("not poses: {other:?}"),
-        }
-    };
-    let (a, a2, b) = (sample(&named), sample(&named), sample(&unnamed));
+    let (a, a2, b) = (
+        sample(&space, &named, 2, 5),
+        sample(&space, &named, 2, 5),
+        sample(&space, &unnamed, 2, 5),
+    );
     assert_eq!(a, a2, "sampling is reproducible");
     let diff = a
         .iter()
@@ -122,15 +133,5 @@ fn a_model_without_names_ignores_them() {
     for j in &mut renamed.joints {
         j.name = format!("{}_x", j.name.to_uppercase());
     }
-    let run_one = |rig: &models::rig::Rig| {
-        let prepared = space.prepare(Arc::new(rig.clone())).unwrap();
-        let req = JobRequest::Sample {
-            count: 1,
-            seed: 2,
-            sampler: SamplerSpec::Ddim { steps: 3, eta: 0.0 },
-            bone_guidance: 0.0,
-        };
-        space.run(&prepared, req).unwrap()
-    };
-    assert_eq!(run_one(&named), run_one(&renamed));
+    assert_eq!(sample(&space, &named, 1, 2), sample(&space, &renamed, 1, 2));
 }
