@@ -514,7 +514,8 @@ fn service_info_json(i: &pb::ServiceInfo) -> serde_json::Value {
     json!({
         "server_version": i.server_version,
         "model": {"name": m.name, "version": m.version, "diffusion_steps": m.diffusion_steps,
-                  "sigma_p": m.sigma_p, "train_steps": m.train_steps},
+                  "sigma_p": m.sigma_p, "train_steps": m.train_steps,
+                  "reads_joint_names": m.reads_joint_names},
         "limits": {"max_count": l.max_count, "max_stream_count": l.max_stream_count,
                    "max_steps": l.max_steps, "max_nodes": l.max_nodes, "max_joints": l.max_joints,
                    "max_vertices": l.max_vertices, "max_frames": l.max_frames,

@@ -515,6 +515,7 @@ pub fn service_info(meta: &ModelMeta, limits: &Limits, defaults: &Defaults) -> p
             diffusion_steps: u32_of(limits.max_steps),
             sigma_p: meta.sigma_p,
             train_steps: meta.train_steps,
+            reads_joint_names: meta.name_features,
         }),
         limits: Some(pb::Limits {
             max_count: u32_of(limits.max_count),

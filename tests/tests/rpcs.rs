@@ -32,7 +32,10 @@ async fn every_rpc_round_trips() {
     let svc = client.info().await.expect("info");
     let limits = svc.limits.expect("limits");
     assert!(limits.max_count >= 2 && limits.max_steps >= 4);
-    assert!(!svc.model.expect("model").name.is_empty());
+    let model = svc.model.expect("model");
+    assert!(!model.name.is_empty());
+    let default = models::pose_space::PoseSpace::load_default().expect("default model");
+    assert_eq!(model.reads_joint_names, default.meta().name_features);
     let defaults = svc.defaults.expect("defaults");
     assert_eq!(
         defaults.bone_guidance,
