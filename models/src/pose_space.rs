@@ -459,13 +459,16 @@ impl PoseSpace {
             ));
         }
         let norm = NormalisedRig::new(&rig);
-        let names: Vec<[f32; NAME_DIM]> =
-            rig.node_names().iter().map(|n| name_features(n)).collect();
+        // Only a model that reads names pays for tokenising them.
+        let names: Option<Vec<[f32; NAME_DIM]>> = self
+            .meta
+            .name_features
+            .then(|| rig.node_names().iter().map(|n| name_features(n)).collect());
         let raw = model_features(
             &norm.rest,
             &rig.node_parents,
             norm.mesh.as_deref(),
-            Some(&names),
+            names.as_deref(),
             self.meta.name_features,
         );
         let feats = raw

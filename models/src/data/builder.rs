@@ -83,13 +83,18 @@ impl RigRecord {
         model: &crate::net::weights::LoadedModel,
     ) -> Result<crate::net::PreparedRig, crate::net::NetError> {
         let rest: Vec<Vec3> = self.rest.iter().map(|p| Vec3::from_array(*p)).collect();
-        let names = self.name_features();
+        let with_names = model.card.meta.name_features;
+        let names = if with_names {
+            self.name_features()
+        } else {
+            None
+        };
         let feats = crate::features::model_features(
             &rest,
             &self.parents,
             self.mesh.as_deref(),
             names.as_deref(),
-            model.card.meta.name_features,
+            with_names,
         )
         .iter()
         .map(|f| model.card.meta.normalise_features(f))
