@@ -126,22 +126,27 @@ fn mesh_is_closed_outward_and_has_unit_normals() {
 fn clip_matches_fk_of_the_keyframes() {
     for kind in Creature::ALL {
         let built = procedural::build(kind, 0);
-        let clip = &built.rig.clips[0];
-        assert_eq!(clip.name, kind.clip_name());
-        assert_eq!(built.keyframes.len(), KEYFRAMES);
+        assert_eq!(built.rig.clips[0].name, kind.clip_name());
         assert!((20..=40).contains(&KEYFRAMES));
-        assert_eq!(clip.frames.len(), KEYFRAMES);
-        for (k, locals) in built.keyframes.iter().enumerate() {
-            let world = fk(&built.rig, locals).unwrap();
-            for (j, m) in world.iter().enumerate() {
-                assert!((m.w_axis.truncate() - clip.frames[k][j]).length() < 1e-5);
-            }
-            // Non-root joints keep their rest translation and scale: bone lengths are exact.
-            for (l, joint) in locals.iter().zip(&built.rig.joints) {
-                if joint.parent.is_some() {
-                    assert_eq!(l.translation, joint.rest_local.translation);
-                    assert_eq!(l.scale, joint.rest_local.scale);
-                }
+        assert_clip_is_fk_of_keyframes(&built);
+    }
+}
+
+/// The rig's one clip has [`KEYFRAMES`] frames, each the FK of its keyframe, and non-root
+/// joints keep their rest translation and scale (bone lengths are exact).
+fn assert_clip_is_fk_of_keyframes(built: &procedural::ProceduralRig) {
+    let clip = &built.rig.clips[0];
+    assert_eq!(built.keyframes.len(), KEYFRAMES);
+    assert_eq!(clip.frames.len(), KEYFRAMES);
+    for (k, locals) in built.keyframes.iter().enumerate() {
+        let world = fk(&built.rig, locals).unwrap();
+        for (j, m) in world.iter().enumerate() {
+            assert!((m.w_axis.truncate() - clip.frames[k][j]).length() < 1e-5);
+        }
+        for (l, joint) in locals.iter().zip(&built.rig.joints) {
+            if joint.parent.is_some() {
+                assert_eq!(l.translation, joint.rest_local.translation);
+                assert_eq!(l.scale, joint.rest_local.scale);
             }
         }
     }
@@ -168,4 +173,77 @@ fn creature_names_round_trip() {
         assert_eq!(Creature::from_name(kind.name()), Some(kind));
     }
     assert_eq!(Creature::from_name("dragon"), None);
+}
+
+/// Mean height of every joint in one frame.
+fn mean_height(frame: &[Vec3]) -> f32 {
+    frame.iter().map(|p| p.y).sum::<f32>() / frame.len() as f32
+}
+
+#[test]
+fn repertoire_starts_with_the_cycle_then_moves_the_whole_body() {
+    for kind in Creature::ALL {
+        let takes = procedural::repertoire(kind, 3);
+        let names: Vec<&str> = takes.iter().map(|t| t.rig.clips[0].name.as_str()).collect();
+        assert_eq!(
+            names,
+            [kind.clip_name(), "idle", "run", "jump", "attack", "death"],
+            "{kind:?}"
+        );
+        assert_eq!(
+            takes[0],
+            procedural::build(kind, 3),
+            "{kind:?}: the cycle is build's"
+        );
+        for take in &takes {
+            assert_eq!(take.rig.joints, takes[0].rig.joints, "{kind:?}: one rig");
+            assert_clip_is_fk_of_keyframes(take);
+        }
+        let rest: Vec<Vec3> = takes[0].rig.joint_rest_positions();
+        let height = rest.iter().map(|p| p.y).fold(0.0f32, f32::max);
+        // The jump lifts the root by at least a third of the creature's height at its peak.
+        let root = takes[0]
+            .rig
+            .joints
+            .iter()
+            .position(|j| j.parent.is_none())
+            .unwrap();
+        let peak = takes[3].rig.clips[0]
+            .frames
+            .iter()
+            .map(|f| f[root].y)
+            .fold(f32::MIN, f32::max);
+        assert!(
+            peak - rest[root].y > 0.3 * height,
+            "{kind:?}: jump peak {peak}"
+        );
+        // The death ends lying down (a snake, already down, goes limp): the joints sit far
+        // lower than at rest.
+        let last = takes[5].rig.clips[0].frames.last().unwrap();
+        if kind == Creature::Snake {
+            let moved = last
+                .iter()
+                .zip(&rest)
+                .map(|(p, q)| (*p - *q).length())
+                .fold(0.0, f32::max);
+            assert!(moved > 0.1 * height, "{kind:?}: limp by {moved}");
+            continue;
+        }
+        assert!(
+            mean_height(last) < 0.6 * mean_height(&rest),
+            "{kind:?}: died at mean height {} against {} at rest",
+            mean_height(last),
+            mean_height(&rest)
+        );
+    }
+    // Deterministic in (kind, seed), other seeds other moves.
+    let kind = Creature::Quadruped;
+    assert_eq!(
+        procedural::repertoire(kind, 5),
+        procedural::repertoire(kind, 5)
+    );
+    assert_ne!(
+        procedural::repertoire(kind, 5)[5].keyframes,
+        procedural::repertoire(kind, 6)[5].keyframes
+    );
 }

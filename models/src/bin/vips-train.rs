@@ -91,6 +91,10 @@ struct Args {
     /// Seeds of every procedural creature kind added to the training split (0: none).
     #[arg(long, default_value_t = 0)]
     procedural: u64,
+    /// Give the procedural creatures their whole repertoire (idle, run, jump, attack, death
+    /// beside the cycle), so training sees whole-body moves on made topologies.
+    #[arg(long)]
+    repertoire: bool,
     /// How the trees of a multi-root rig relate in the attention: `separate` (far apart) or
     /// `siblings` (roots as siblings under one virtual root).
     #[arg(long, default_value = "separate", value_parser = ["separate", "siblings"])]
@@ -176,6 +180,7 @@ fn main() -> anyhow::Result<()> {
         &args.cache,
         &BuildOptions {
             procedural_seeds: args.procedural,
+            procedural_repertoire: args.repertoire,
             ..BuildOptions::default()
         },
         args.rebuild,

@@ -25,6 +25,10 @@ pub struct BuildOptions {
     /// seeds of every kind, each kind its own family. They widen the topologies training sees
     /// (many legs, wings) with the project's own data; σ_P stays that of the real rigs.
     pub procedural_seeds: u64,
+    /// Give every procedural creature its whole repertoire of clips
+    /// ([`crate::rig::procedural::repertoire`]: idle, run, jump, attack, death beside its
+    /// cycle) rather than the cycle alone, so training sees whole-body moves on them.
+    pub procedural_repertoire: bool,
 }
 
 impl Default for BuildOptions {
@@ -33,6 +37,7 @@ impl Default for BuildOptions {
             fps: 10.0,
             filter_static: true,
             procedural_seeds: 0,
+            procedural_repertoire: false,
         }
     }
 }
@@ -314,19 +319,35 @@ fn add_procedural(
     import_opts: &ImportOptions,
     report: &mut BuildReport,
 ) -> Result<(), DataError> {
-    use crate::rig::procedural::{Creature, glb};
+    use crate::rig::procedural::{Creature, build, repertoire};
     for seed in 0..opts.procedural_seeds {
         for kind in Creature::ALL {
             let path = format!("{PROCEDURAL_FAMILY}{}-{seed}.glb", kind.name());
-            let bytes = glb(kind, seed).map_err(|e| DataError::Procedural {
+            let fail = |reason: String| DataError::Procedural {
                 name: path.clone(),
-                reason: e.to_string(),
-            })?;
-            let rig =
-                import_rig(&bytes, &path, import_opts).map_err(|e| DataError::Procedural {
-                    name: path.clone(),
-                    reason: e.to_string(),
-                })?;
+                reason,
+            };
+            let takes = if opts.procedural_repertoire {
+                repertoire(kind, seed)
+            } else {
+                vec![build(kind, seed)]
+            };
+            // One GLB per clip (the exporter writes one clip), each imported like a real file;
+            // the clips then join the first import, which holds the same rig.
+            let mut rig: Option<crate::rig::Rig> = None;
+            for take in &takes {
+                let bytes = take.glb().map_err(|e| fail(e.to_string()))?;
+                let imported =
+                    import_rig(&bytes, &path, import_opts).map_err(|e| fail(e.to_string()))?;
+                match rig.as_mut() {
+                    None => rig = Some(imported),
+                    Some(base) if base.node_parents == imported.node_parents => {
+                        base.clips.extend(imported.clips);
+                    }
+                    Some(_) => return Err(fail("a repertoire clip changed the node set".into())),
+                }
+            }
+            let Some(rig) = rig else { continue };
             let norm = NormalisedRig::new(&rig);
             let (clips, offsets) = clip_offsets(&rig, &norm, opts, report);
             if clips.is_empty() {
@@ -407,5 +428,36 @@ mod tests {
         assert_ne!(ds.rigs[0].rest, ds.rigs[5].rest);
         let again = build_dataset(dir.path(), &[], &opts).unwrap();
         assert_eq!(again.rigs[3].offsets, ds.rigs[3].offsets);
+    }
+
+    #[test]
+    fn the_repertoire_adds_whole_body_clips_to_the_same_creatures() {
+        let dir = tempfile::tempdir().unwrap();
+        let cycle_only = BuildOptions {
+            procedural_seeds: 1,
+            ..BuildOptions::default()
+        };
+        let with_repertoire = BuildOptions {
+            procedural_repertoire: true,
+            ..cycle_only.clone()
+        };
+        let a = build_dataset(dir.path(), &[], &cycle_only).unwrap();
+        let b = build_dataset(dir.path(), &[], &with_repertoire).unwrap();
+        assert_eq!(a.rigs.len(), b.rigs.len());
+        for (x, y) in a.rigs.iter().zip(&b.rigs) {
+            assert_eq!((&x.rest, &x.parents), (&y.rest, &y.parents), "{}", x.path);
+            // The cycle comes first and is unchanged; the other clips follow it in order.
+            assert_eq!(y.clips[0], x.clips[0]);
+            assert_eq!(y.offsets[..x.offsets.len()], x.offsets[..]);
+            let names: Vec<&str> = y.clips.iter().map(|c| c.name.as_str()).collect();
+            assert!(names.ends_with(&["jump", "attack", "death"]), "{names:?}");
+            let spans_cover = y.clips.iter().map(|c| c.len).sum::<usize>();
+            assert_eq!(spans_cover, y.offsets.len());
+            assert!(
+                y.clips
+                    .windows(2)
+                    .all(|w| w[1].start == w[0].start + w[0].len)
+            );
+        }
     }
 }

@@ -77,6 +77,9 @@ pub fn load_or_build(
     if opts.procedural_seeds > 0 {
         h.update(format!(" procedural={}", opts.procedural_seeds));
     }
+    if opts.procedural_repertoire {
+        h.update(" repertoire");
+    }
     let key = hex::encode(h.finalize());
     if !rebuild && let Some(ds) = store::load(cache_dir, "dataset", &key)? {
         return Ok(ds);

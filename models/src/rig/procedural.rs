@@ -15,6 +15,11 @@
 //!
 //! Keyframes are local TRS per joint ([`ProceduralRig::keyframes`]); the rig's [`Clip`] holds
 //! their FK world positions.
+//!
+//! [`repertoire`] gives a creature more clips than its cycle, for training data: idle, run,
+//! jump (the root lifts, joints fold), attack (the front rears up) and death (the body rolls
+//! onto its side, or for a biped sometimes its back or face, then holds), with sizes, bend
+//! directions and the side of the fall drawn from the seed.
 
 use std::f32::consts::{FRAC_PI_2, TAU};
 
@@ -118,15 +123,29 @@ impl ProceduralRig {
 /// Builds a creature. Deterministic in `(kind, seed)`.
 pub fn build(kind: Creature, seed: u64) -> ProceduralRig {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt(kind));
+    creature(kind, &mut rng).finish(kind.name(), kind.clip_name())
+}
+
+/// The creature of [`build`] once per clip of its repertoire: first its cycle (the clip
+/// [`build`] gives, bit for bit), then idle, run, jump, attack and death, where the whole
+/// body lifts, rears up or falls over (DESIGN.md §8: training data made by project code).
+/// Every entry holds the same rig with one clip. Deterministic in `(kind, seed)`.
+pub fn repertoire(kind: Creature, seed: u64) -> Vec<ProceduralRig> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt(kind));
+    creature(kind, &mut rng).finish_repertoire(kind)
+}
+
+/// The unfinished creature of `kind`: skeleton and oscillators.
+fn creature(kind: Creature, rng: &mut ChaCha8Rng) -> Builder<'_> {
     match kind {
-        Creature::Quadruped => quadruped(&mut rng),
-        Creature::Biped => biped(&mut rng),
-        Creature::Snake => snake(&mut rng),
+        Creature::Quadruped => quadruped(rng),
+        Creature::Biped => biped(rng),
+        Creature::Snake => snake(rng),
         Creature::Centipede => {
             let n = rng.random_range(8..=10);
-            centipede_with(&mut rng, n)
+            centipede_with(rng, n)
         }
-        Creature::Bird => bird(&mut rng),
+        Creature::Bird => bird(rng),
     }
 }
 
@@ -137,7 +156,8 @@ pub fn centipede(segments: usize, seed: u64) -> ProceduralRig {
     let n = segments.clamp(*CENTIPEDE_SEGMENTS.start(), *CENTIPEDE_SEGMENTS.end());
     // Draw the segment count the way `build` does, so both share proportions for a seed.
     let _ = rng.random_range(8..=10);
-    centipede_with(&mut rng, n)
+    let kind = Creature::Centipede;
+    centipede_with(&mut rng, n).finish(kind.name(), kind.clip_name())
 }
 
 /// The GLB of a creature with its clip. Deterministic in `(kind, seed)`.
@@ -273,7 +293,56 @@ impl<'r> Builder<'r> {
         });
     }
 
+    /// The creature with its cycle clip.
     fn finish(self, name: &str, clip_name: &str) -> ProceduralRig {
+        let (rig, rest_rot) = self.rig(name);
+        let keyframes = self.keyframes(&rig, &rest_rot, &Style::CYCLE, &[]);
+        with_clip(rig, clip_name, keyframes)
+    }
+
+    /// The creature once per clip of [`repertoire`]: the cycle, then the whole-body clips,
+    /// their sizes and directions drawn from the builder's generator.
+    fn finish_repertoire(mut self, kind: Creature) -> Vec<ProceduralRig> {
+        let (rig, rest_rot) = self.rig(kind.name());
+        let mut out = Vec::with_capacity(1 + REPERTOIRE.len());
+        let cycle = self.keyframes(&rig, &rest_rot, &Style::CYCLE, &[]);
+        out.push(with_clip(rig.clone(), kind.clip_name(), cycle));
+        for (clip_name, base) in REPERTOIRE {
+            let style = self.draw_style(&base, kind);
+            // Each joint bends its own way in a whole-body clip: a sign and size per joint.
+            let bends: Vec<f32> = (0..self.specs.len())
+                .map(|_| self.vary(-1.0, 1.0))
+                .collect();
+            let keyframes = self.keyframes(&rig, &rest_rot, &style, &bends);
+            out.push(with_clip(rig.clone(), clip_name, keyframes));
+        }
+        out
+    }
+
+    /// One clip's variant of a repertoire style: sizes jittered, falls to a random side (and,
+    /// for upright creatures, sometimes backwards or forwards instead).
+    fn draw_style(&mut self, base: &Style, kind: Creature) -> Style {
+        let mut st = *base;
+        st.amp *= self.vary(0.8, 1.25);
+        st.flex *= self.vary(0.7, 1.3);
+        st.lift *= self.vary(0.7, 1.3);
+        st.pitch *= self.vary(0.7, 1.3);
+        if self.rng.random_bool(0.5) {
+            st.roll = -st.roll;
+        }
+        if kind == Creature::Snake {
+            // Already on the floor: a snake's fall is its body going limp, not a roll.
+            st.roll = 0.0;
+        } else if base.hold && kind == Creature::Biped && self.rng.random_bool(0.5) {
+            // Fall on the back or the face rather than the side.
+            st.pitch = st.roll.abs() * if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            st.roll = 0.0;
+        }
+        st
+    }
+
+    /// The rig at rest (no clip) and every joint's rest-world rotation.
+    fn rig(&self, name: &str) -> (Rig, Vec<Quat>) {
         let n = self.specs.len();
         let mut joints: Vec<Joint> = Vec::with_capacity(n);
         let mut rest_rot: Vec<Quat> = Vec::with_capacity(n);
@@ -321,38 +390,173 @@ impl<'r> Builder<'r> {
         };
         rig.rebuild_node_set();
 
+        (rig, rest_rot)
+    }
+
+    /// One clip's keyframes in `style`. `bends` holds a factor in [-1, 1] per joint for the
+    /// style's flex (empty: none).
+    fn keyframes(
+        &self,
+        rig: &Rig,
+        rest_rot: &[Quat],
+        style: &Style,
+        bends: &[f32],
+    ) -> Vec<Vec<Trs>> {
+        // Whole-body moves pivot on the floor below the root and lift by the creature's height.
+        let height = self.specs.iter().map(|s| s.pos.y).fold(0.0f32, f32::max);
         let mut keyframes = Vec::with_capacity(KEYFRAMES);
-        let mut frames = Vec::with_capacity(KEYFRAMES);
         for k in 0..KEYFRAMES {
             let tau = k as f32 / KEYFRAMES as f32;
+            let env = if style.hold {
+                smoothstep(0.05, 0.6, tau)
+            } else {
+                (std::f32::consts::PI * tau).sin().powi(2)
+            };
             let mut locals: Vec<Trs> = rig.joints.iter().map(|j| j.rest_local).collect();
             for (j, local) in locals.iter_mut().enumerate() {
                 let mut delta = Quat::IDENTITY;
                 for o in &self.osc[j] {
-                    let angle = o.offset + o.amp * (TAU * (o.freq * tau + o.phase)).sin();
+                    let angle =
+                        o.offset + style.amp * o.amp * (TAU * (o.freq * tau + o.phase)).sin();
                     // A rest-world axis seen from the joint's own rest frame.
                     let axis = (rest_rot[j].inverse() * o.axis).normalize();
                     delta *= Quat::from_axis_angle(axis, angle);
                 }
+                if let (Some(bend), Some(o)) = (bends.get(j), self.osc[j].first()) {
+                    let axis = (rest_rot[j].inverse() * o.axis).normalize();
+                    let reach = self.osc[j].iter().map(|o| o.amp.abs()).fold(0.0, f32::max);
+                    delta *= Quat::from_axis_angle(axis, bend * style.flex * reach * env);
+                }
                 local.rotation = (local.rotation * delta).normalize();
                 if rig.joints[j].parent.is_none() {
-                    let offset =
-                        self.travel * tau + Vec3::Y * self.bob.0 * (TAU * self.bob.1 * tau).sin();
+                    let offset = style.travel
+                        * (self.travel * tau
+                            + Vec3::Y * self.bob.0 * (TAU * self.bob.1 * tau).sin());
                     let target = self.specs[j].pos + offset;
-                    local.translation = rig.joints[j].pre.inverse().transform_point3(target);
+                    let pre = rig.joints[j].pre;
+                    local.translation = pre.inverse().transform_point3(target);
+                    if style.roll != 0.0 || style.pitch != 0.0 || style.lift != 0.0 {
+                        let root = self.specs[j].pos;
+                        let pivot = Vec3::new(root.x, 0.0, root.z);
+                        let body =
+                            Mat4::from_translation(pivot + Vec3::Y * style.lift * height * env)
+                                * Mat4::from_quat(
+                                    Quat::from_rotation_z(style.roll * env)
+                                        * Quat::from_rotation_x(style.pitch * env),
+                                )
+                                * Mat4::from_translation(-pivot);
+                        // The root hangs in `pre`: move its world matrix, then re-express it.
+                        *local = Trs::from_matrix(&(pre.inverse() * body * pre * local.matrix()));
+                    }
                 }
             }
-            let world = fk_unchecked(&rig, &locals);
-            frames.push(world.iter().map(|m| m.w_axis.truncate()).collect());
             keyframes.push(locals);
         }
-        rig.clips.push(Clip {
-            name: clip_name.to_string(),
-            fps: FPS,
-            frames,
-        });
-        ProceduralRig { rig, keyframes }
+        keyframes
     }
+}
+
+/// A style of clip: how it plays the creature's oscillators and what its whole body does.
+#[derive(Clone, Copy, Debug)]
+struct Style {
+    /// Scale of every oscillator's amplitude.
+    amp: f32,
+    /// Scale of the forward travel and the vertical bob.
+    travel: f32,
+    /// Extra bend of every oscillating joint, in units of its largest amplitude, at full
+    /// envelope (times the joint's factor in `bends`).
+    flex: f32,
+    /// Root lift at full envelope, as a share of the creature's height.
+    lift: f32,
+    /// Whole-body roll about +Z (the facing axis) at full envelope, radians.
+    roll: f32,
+    /// Whole-body pitch about +X at full envelope, radians (negative rears the front up).
+    pitch: f32,
+    /// The envelope eases in and holds (a fall) rather than rising and falling back.
+    hold: bool,
+}
+
+impl Style {
+    /// The looping cycle every creature has (walk, slither, crawl, flap).
+    const CYCLE: Style = Style {
+        amp: 1.0,
+        travel: 1.0,
+        flex: 0.0,
+        lift: 0.0,
+        roll: 0.0,
+        pitch: 0.0,
+        hold: false,
+    };
+}
+
+/// The whole-body clips of [`repertoire`] after the cycle, by name.
+const REPERTOIRE: [(&str, Style); 5] = [
+    (
+        "idle",
+        Style {
+            amp: 0.25,
+            travel: 0.0,
+            ..Style::CYCLE
+        },
+    ),
+    (
+        "run",
+        Style {
+            amp: 1.7,
+            travel: 2.0,
+            ..Style::CYCLE
+        },
+    ),
+    (
+        "jump",
+        Style {
+            amp: 0.3,
+            travel: 0.5,
+            flex: 1.2,
+            lift: 0.5,
+            pitch: -0.2,
+            ..Style::CYCLE
+        },
+    ),
+    (
+        "attack",
+        Style {
+            amp: 0.5,
+            travel: 0.0,
+            flex: 0.8,
+            pitch: -0.45,
+            ..Style::CYCLE
+        },
+    ),
+    (
+        "death",
+        Style {
+            amp: 0.1,
+            travel: 0.0,
+            flex: 1.0,
+            lift: 0.05,
+            roll: FRAC_PI_2,
+            hold: true,
+            ..Style::CYCLE
+        },
+    ),
+];
+
+/// `rig` with one clip: the FK world positions of `keyframes`.
+fn with_clip(mut rig: Rig, clip_name: &str, keyframes: Vec<Vec<Trs>>) -> ProceduralRig {
+    let frames = keyframes
+        .iter()
+        .map(|locals| {
+            let world = fk_unchecked(&rig, locals);
+            world.iter().map(|m| m.w_axis.truncate()).collect()
+        })
+        .collect();
+    rig.clips.push(Clip {
+        name: clip_name.to_string(),
+        fps: FPS,
+        frames,
+    });
+    ProceduralRig { rig, keyframes }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -496,7 +700,7 @@ fn v(x: f32, y: f32, z: f32) -> Vec3 {
     Vec3::new(x, y, z)
 }
 
-fn quadruped(rng: &mut ChaCha8Rng) -> ProceduralRig {
+fn quadruped(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let body = b.vary(0.9, 1.3);
     let leg = b.vary(0.45, 0.7);
@@ -608,10 +812,10 @@ fn quadruped(rng: &mut ChaCha8Rng) -> ProceduralRig {
     b.add("IK_paw_L", Some(hips), ik_target, Kind::Control, 0.0);
     b.travel = v(0.0, 0.0, 1.6 * body);
     b.bob = (0.02, 2.0);
-    b.finish("quadruped", Creature::Quadruped.clip_name())
+    b
 }
 
-fn biped(rng: &mut ChaCha8Rng) -> ProceduralRig {
+fn biped(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let hh = b.vary(1.5, 1.9);
     let arm = b.vary(0.9, 1.1);
@@ -697,10 +901,10 @@ fn biped(rng: &mut ChaCha8Rng) -> ProceduralRig {
     );
     b.travel = v(0.0, 0.0, 1.4 * hh / 1.7);
     b.bob = (0.025, 2.0);
-    b.finish("biped", Creature::Biped.clip_name())
+    b
 }
 
-fn snake(rng: &mut ChaCha8Rng) -> ProceduralRig {
+fn snake(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let n = b.rng.random_range(9..=14usize);
     let seg = b.vary(0.12, 0.18);
@@ -732,10 +936,10 @@ fn snake(rng: &mut ChaCha8Rng) -> ProceduralRig {
     let tail_z = b.pos(prev).z - 0.8 * seg;
     let _tail = b.bone("tail", prev, v(0.0, r, tail_z), r * 0.3);
     b.travel = v(0.0, 0.0, n as f32 * seg * 0.5);
-    b.finish("snake", Creature::Snake.clip_name())
+    b
 }
 
-fn centipede_with(rng: &mut ChaCha8Rng, n: usize) -> ProceduralRig {
+fn centipede_with(rng: &mut ChaCha8Rng, n: usize) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let seg = b.vary(0.1, 0.14);
     let w = b.vary(0.05, 0.07);
@@ -783,10 +987,10 @@ fn centipede_with(rng: &mut ChaCha8Rng, n: usize) -> ProceduralRig {
     let tail_z = b.pos(prev).z - 0.8 * seg;
     let _tail = b.bone("tail", prev, v(0.0, h, tail_z), 0.5 * w);
     b.travel = v(0.0, 0.0, n as f32 * seg * 0.6);
-    b.finish("centipede", Creature::Centipede.clip_name())
+    b
 }
 
-fn bird(rng: &mut ChaCha8Rng) -> ProceduralRig {
+fn bird(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let s = b.vary(0.8, 1.2);
     let span = b.vary(0.9, 1.3);
@@ -855,5 +1059,5 @@ fn bird(rng: &mut ChaCha8Rng) -> ProceduralRig {
     b.osc(tail1, X, 0.1, 0.0, 2.0, 0.0);
     b.travel = v(0.0, 0.0, 0.5 * s);
     b.bob = (0.05 * s, 2.0);
-    b.finish("bird", Creature::Bird.clip_name())
+    b
 }
