@@ -255,13 +255,20 @@ fn main() -> anyhow::Result<()> {
             e_rest += eval::edit_error(&rest, pose, &constrained)?;
             n_e += 1;
         }
-        let n_e = n_e.max(1) as f64;
+        // With no edits run (`--edits 0`) the edit columns say so rather than show a zero.
+        let edit_cell = |sum: f64| {
+            if n_e == 0 {
+                "—".to_string()
+            } else {
+                format!("{:.4}", sum / n_e as f64)
+            }
+        };
         edit_lines.push(format!(
-            "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+            "| {name} | {} | {} | {} | {} | {:.4} | {:.4} |",
             rec.family,
-            e_model / n_e,
-            e_ik / n_e,
-            e_rest / n_e,
+            edit_cell(e_model),
+            edit_cell(e_ik),
+            edit_cell(e_rest),
             inv_err,
             mean_offset
         ));
@@ -275,15 +282,15 @@ fn main() -> anyhow::Result<()> {
             });
         }
         eprintln!(
-            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {:.4} vs ik {:.4}",
+            "{name}: fsd {:.4} P {:.2} R {:.2} onn {:.2} bone {:.4} | inv {:.4} | edit {} vs ik {}",
             scores.fsd,
             scores.precision,
             scores.recall,
             scores.o_nn,
             scores.bone_err,
             inv_err,
-            e_model / n_e,
-            e_ik / n_e
+            edit_cell(e_model),
+            edit_cell(e_ik)
         );
     }
     let mut md = String::new();
