@@ -5,25 +5,14 @@
 
 use std::sync::Arc;
 
-use models::data::{BuildOptions, Dataset, build_dataset};
 use models::features::{NAME_DIM, model_feature_dim, names::KNOWN};
 use models::net::weights;
 use models::pose_space::{JobOutput, JobRequest, PoseSpace, SamplerSpec};
 use models::rig::procedural::{Creature, build};
-use models::train::{TrainConfig, Trainer};
+use models::train::Trainer;
 
-/// Every procedural creature once, built through the dataset builder with no files.
-fn procedural_dataset(dir: &std::path::Path) -> Dataset {
-    build_dataset(
-        dir,
-        &[],
-        &BuildOptions {
-            procedural_seeds: 1,
-            ..BuildOptions::default()
-        },
-    )
-    .unwrap()
-}
+mod train_common;
+use train_common::{procedural_dataset, tiny_config};
 
 /// `count` DDIM poses of `rig` from `seed`.
 fn sample(
@@ -43,25 +32,6 @@ fn sample(
         JobOutput::Poses { poses } => poses,
         other => panic!("not poses: {other:?}"),
     }
-}
-
-fn tiny_config(names: bool) -> TrainConfig {
-    let mut cfg = TrainConfig {
-        batch: 4,
-        eval_every: 1000,
-        checkpoint_every: 1000,
-        name_features: names,
-        name_dropout: 0.3,
-        ..TrainConfig::default()
-    };
-    cfg.model.d_model = 16;
-    cfg.model.layers = 1;
-    cfg.model.heads = 2;
-    cfg.model.ffn = 16;
-    cfg.model.feature_dim = model_feature_dim(names);
-    cfg.optim.total = 4;
-    cfg.optim.warmup = 1;
-    cfg
 }
 
 #[test]

@@ -2,15 +2,17 @@
 //! the diffusion loss on x0, AdamW with warm-up and cosine decay, EMA weights, gradient
 //! clipping, checkpoints that resume exactly, progress lines and periodic dev evaluation.
 //!
-//! Reproducibility: the random state of step `s` is derived from `(seed, s)` alone, so a run
-//! resumed from a checkpoint draws the same batches as one that never stopped.
+//! Reproducibility: the initial weights come from the seed ([`crate::net::init::seeded`]) and
+//! the random state of step `s` is derived from `(seed, s)` alone, so one command trains the
+//! same weights on the same machine, and a run resumed from a checkpoint draws the same
+//! batches as one that never stopped.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use glam::Vec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -340,7 +342,9 @@ impl Trainer {
         meta.name = "vips-posespace".into();
         meta.version = env!("CARGO_PKG_VERSION").into();
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        // Seeded: candle's own VarMap initialisation draws from an unseeded generator, so two
+        // runs of one command would start from different weights.
+        let vb = crate::net::init::seeded(&varmap, cfg.seed, &device);
         let mut model = Denoiser::new(vb, &cfg.model)?;
         // Training needs the differentiable ops (candle's fused softmax/layer norm have no
         // backward pass).
