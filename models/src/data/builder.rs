@@ -395,13 +395,18 @@ pub fn mean_offset_length<'a>(rigs: impl Iterator<Item = &'a RigRecord>) -> f32 
 mod tests {
     use super::*;
 
+    /// The default options with `seeds` seeds of every procedural creature.
+    fn with_procedural(seeds: u64) -> BuildOptions {
+        BuildOptions {
+            procedural_seeds: seeds,
+            ..BuildOptions::default()
+        }
+    }
+
     #[test]
     fn procedural_creatures_join_the_training_split_as_their_own_families() {
         let dir = tempfile::tempdir().unwrap();
-        let opts = BuildOptions {
-            procedural_seeds: 2,
-            ..BuildOptions::default()
-        };
+        let opts = with_procedural(2);
         let ds = build_dataset(dir.path(), &[], &opts).unwrap();
         assert_eq!(
             ds.rigs.len(),
@@ -433,13 +438,10 @@ mod tests {
     #[test]
     fn the_repertoire_adds_whole_body_clips_to_the_same_creatures() {
         let dir = tempfile::tempdir().unwrap();
-        let cycle_only = BuildOptions {
-            procedural_seeds: 1,
-            ..BuildOptions::default()
-        };
+        let cycle_only = with_procedural(1);
         let with_repertoire = BuildOptions {
             procedural_repertoire: true,
-            ..cycle_only.clone()
+            ..with_procedural(1)
         };
         let a = build_dataset(dir.path(), &[], &cycle_only).unwrap();
         let b = build_dataset(dir.path(), &[], &with_repertoire).unwrap();
