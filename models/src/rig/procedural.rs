@@ -320,7 +320,7 @@ impl<'r> Builder<'r> {
     }
 
     /// One clip's variant of a repertoire style: sizes jittered, falls to a random side (and,
-    /// for upright creatures, sometimes backwards or forwards instead).
+    /// for a biped, half the time backwards or forwards instead).
     fn draw_style(&mut self, base: &Style, kind: Creature) -> Style {
         let mut st = *base;
         st.amp *= self.vary(0.8, 1.25);
