@@ -88,6 +88,11 @@ struct Args {
     /// Standard deviation of the tilt angle, in radians.
     #[arg(long, default_value_t = 0.3)]
     tilt_sigma: f32,
+    /// The largest random yaw about +Y, in degrees: each row turns by a uniform angle in
+    /// [−D, D]. 180 turns every row to any heading; 0 keeps the assets' own facing (glTF
+    /// assets face +Z).
+    #[arg(long, default_value_t = 180.0)]
+    yaw_degrees: f32,
     /// Seeds of every procedural creature kind added to the training split (0: none).
     #[arg(long, default_value_t = 0)]
     procedural: u64,
@@ -159,6 +164,11 @@ fn main() -> anyhow::Result<()> {
         args.tilt_sigma.is_finite() && (0.0..=std::f32::consts::PI).contains(&args.tilt_sigma),
         "--tilt-sigma {} must be an angle in [0, π] radians",
         args.tilt_sigma
+    );
+    anyhow::ensure!(
+        args.yaw_degrees.is_finite() && (0.0..=180.0).contains(&args.yaw_degrees),
+        "--yaw-degrees {} must be an angle in [0, 180]",
+        args.yaw_degrees
     );
     anyhow::ensure!(
         (1..=100).contains(&args.low_t_levels),
@@ -241,6 +251,13 @@ fn main() -> anyhow::Result<()> {
     cfg.low_t_levels = args.low_t_levels;
     cfg.augment.tilt = args.tilt;
     cfg.augment.tilt_sigma = args.tilt_sigma;
+    cfg.augment.yaw = args.yaw_degrees > 0.0;
+    // 180 maps to π exactly, so the full turn keeps its old random draws.
+    cfg.augment.yaw_range = if args.yaw_degrees >= 180.0 {
+        std::f32::consts::PI
+    } else {
+        args.yaw_degrees.to_radians()
+    };
     let mut trainer = Trainer::new(&ds, cfg, &args.out)?;
     trainer.run(args.budget_min * 60.0)?;
     let notes = format!(

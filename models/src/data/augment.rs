@@ -40,6 +40,11 @@ impl Sample {
 pub struct AugmentOptions {
     /// Apply a uniform random yaw.
     pub yaw: bool,
+    /// The largest yaw, in radians: the yaw is uniform in [−`yaw_range`, `yaw_range`]. At π
+    /// (the default) every heading is equally likely. Smaller ranges keep the glTF convention
+    /// that an asset faces +Z, so whole-body moves keep their direction relative to the
+    /// creature (a quadruped's death roll about −Z stays about −Z).
+    pub yaw_range: f32,
     /// Probability that a sample loses some end effectors.
     pub drop_leaves: f32,
     /// Share of the leaves dropped when it does (at least one).
@@ -63,6 +68,7 @@ impl Default for AugmentOptions {
     fn default() -> Self {
         AugmentOptions {
             yaw: true,
+            yaw_range: std::f32::consts::PI,
             drop_leaves: 0.25,
             drop_leaf_share: 0.25,
             insert_mid: 0.25,
@@ -322,8 +328,11 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
         let angle: f32 = rng.sample::<f32, _>(rand_distr::StandardNormal) * opts.tilt_sigma;
         tilt_pose(sample, heading, angle);
     }
-    let yaw = if opts.yaw {
+    let yaw = if opts.yaw && opts.yaw_range >= std::f32::consts::PI {
+        // The full turn draws as it did before `yaw_range` existed, so old runs repeat.
         rng.random_range(0.0..std::f32::consts::TAU)
+    } else if opts.yaw && opts.yaw_range > 0.0 {
+        rng.random_range(-opts.yaw_range..=opts.yaw_range)
     } else {
         0.0
     };
@@ -369,6 +378,35 @@ mod tests {
         assert_eq!(s.names.as_ref().unwrap()[2][0], 0.5);
         assert_eq!(s.names.as_ref().unwrap().len(), 5);
         assert_eq!(s.rest[3], Vec3::new(0.0, 2.0, 0.0));
+    }
+
+    #[test]
+    fn yaw_stays_within_its_range() {
+        // Only the yaw is drawn: no topology, proportion or tilt changes.
+        let opts = |range: f32| AugmentOptions {
+            yaw_range: range,
+            drop_leaves: 0.0,
+            insert_mid: 0.0,
+            ..AugmentOptions::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let narrow: Vec<f32> = (0..200)
+            .map(|_| augment(&mut chain(), &opts(0.25), &mut rng))
+            .collect();
+        assert!(narrow.iter().all(|y| y.abs() <= 0.25), "{narrow:?}");
+        // Both signs, and not all near zero: the range is used, not collapsed.
+        assert!(narrow.iter().any(|&y| y > 0.15) && narrow.iter().any(|&y| y < -0.15));
+        let full: Vec<f32> = (0..200)
+            .map(|_| augment(&mut chain(), &opts(std::f32::consts::PI), &mut rng))
+            .collect();
+        assert!(
+            full.iter().any(|&y| y > 3.0),
+            "the full turn reaches past π"
+        );
+        // A zero range keeps the asset's facing: the sample comes back unrotated.
+        let mut s = chain();
+        assert_eq!(augment(&mut s, &opts(0.0), &mut rng), 0.0);
+        assert_eq!(s, chain());
     }
 
     #[test]

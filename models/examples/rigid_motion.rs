@@ -1,0 +1,321 @@
+//! Diagnostic: how much of a rig's pose variance is whole-body rigid motion, and which way the
+//! rigs fall.
+//!
+//! Every frame is fitted with the rigid motion (rotation about the rest centroid, then a
+//! shift) that best maps the rest pose onto it (the polar factor of the cross-covariance).
+//! Per dev rig it prints the ground truth's total variance (the FSD's `tr Σ`) and the shares
+//! of it that the rigid part and the non-rigid rest carry (the two may sum past 100 %: they
+//! are correlated), with each clip's share. Given a model, it does the same for 200 DDIM-25
+//! samples per rig, so a missing whole-body motion shows as a small rigid share.
+//!
+//! ```text
+//! cargo build --release -p vips-models --example rigid_motion
+//! RAYON_NUM_THREADS=1 target/release/examples/rigid_motion [MODEL_DIR]
+//! target/release/examples/rigid_motion --deaths     # every rig's death-clip roll axis
+//! target/release/examples/rigid_motion --library    # a baseline: rest + training rigid motions
+//! RAYON_NUM_THREADS=1 target/release/examples/rigid_motion MODEL_DIR --rig Horse  # any split
+//! ```
+//! `--rig SUBSTRING` takes the rigs of any split whose file name contains it, in place of the
+//! dev rigs (a training rig is then in distribution: a check, not an evaluation).
+//! `--library` scores, on every dev rig, the rest pose moved by the rigid motions of 200
+//! random training frames (rotation only, centroid kept): a test of whether whole-body motion
+//! transfers across rigs without the model.
+//!
+//! Reads `../shared/data/rigs` through the dataset cache in `cache/`; positions are in the
+//! normalised frame (bbox diagonal 1).
+mod common;
+use glam::{Mat3, Quat, Vec3};
+use models::data::split::Split;
+use models::data::{BuildOptions, RigRecord, load_or_build};
+use models::diffusion::{self, Sampler};
+use models::eval::{Baseline, geometric_mean, score, score_baselines};
+use rand::{Rng, SeedableRng};
+use std::sync::Arc;
+
+/// The rotation nearest to `m` (its polar factor), by Newton's iteration; the identity when
+/// `m` is singular or a reflection.
+fn polar(m: Mat3) -> Mat3 {
+    let mut r = m;
+    for _ in 0..40 {
+        if r.determinant().abs() < 1e-12 {
+            return Mat3::IDENTITY;
+        }
+        r = (r + r.inverse().transpose()) * 0.5;
+    }
+    if r.determinant() < 0.0 {
+        Mat3::IDENTITY
+    } else {
+        r
+    }
+}
+
+fn centroid(p: &[Vec3]) -> Vec3 {
+    p.iter().copied().sum::<Vec3>() / p.len().max(1) as f32
+}
+
+/// The rigid motion that best maps `rest` onto `pose`: the rotation about the rest centroid,
+/// and the centroid's shift.
+fn fit_rigid(rest: &[Vec3], pose: &[Vec3]) -> (Mat3, Vec3) {
+    let (rc, pc) = (centroid(rest), centroid(pose));
+    let mut h = Mat3::ZERO;
+    for (a, b) in rest.iter().zip(pose) {
+        let (x, y) = (*a - rc, *b - pc);
+        h += Mat3::from_cols(y * x.x, y * x.y, y * x.z);
+    }
+    (polar(h), pc - rc)
+}
+
+/// Total variance of a set of per-node offset fields (the trace of their covariance).
+fn total_variance(sets: &[Vec<Vec3>]) -> f32 {
+    let n = sets.first().map_or(0, Vec::len);
+    let f = sets.len().max(1) as f32;
+    let mut mean = vec![Vec3::ZERO; n];
+    for o in sets {
+        for (m, x) in mean.iter_mut().zip(o) {
+            *m += *x / f;
+        }
+    }
+    sets.iter()
+        .map(|o| {
+            o.iter()
+                .zip(&mean)
+                .map(|(x, m)| (*x - *m).length_squared())
+                .sum::<f32>()
+        })
+        .sum::<f32>()
+        / f
+}
+
+/// Total variance, and the shares (in %) of its rigid and non-rigid parts, of `poses` of a
+/// rig with rest pose `rest`.
+fn rigid_shares(rest: &[Vec3], poses: &[Vec<Vec3>]) -> (f32, f32, f32) {
+    let mut offsets = Vec::new();
+    let mut rigid = Vec::new();
+    let mut residual = Vec::new();
+    let rc = centroid(rest);
+    for pose in poses {
+        let (r, shift) = fit_rigid(rest, pose);
+        let o: Vec<Vec3> = pose.iter().zip(rest).map(|(p, a)| *p - *a).collect();
+        let g: Vec<Vec3> = rest
+            .iter()
+            .map(|a| r * (*a - rc) + rc + shift - *a)
+            .collect();
+        residual.push(o.iter().zip(&g).map(|(a, b)| *a - *b).collect());
+        offsets.push(o);
+        rigid.push(g);
+    }
+    let t = total_variance(&offsets);
+    let pct = |v: f32| if t > 0.0 { 100.0 * v / t } else { 0.0 };
+    (
+        t,
+        pct(total_variance(&rigid)),
+        pct(total_variance(&residual)),
+    )
+}
+
+fn vec3s(p: &[[f32; 3]]) -> Vec<Vec3> {
+    p.iter().map(|v| Vec3::from(*v)).collect()
+}
+
+/// The rig's ground-truth frames as positions.
+fn frames(r: &RigRecord) -> Vec<Vec<Vec3>> {
+    let rest = vec3s(&r.rest);
+    r.offsets
+        .iter()
+        .map(|o| {
+            rest.iter()
+                .zip(o)
+                .map(|(a, b)| *a + Vec3::from(*b))
+                .collect()
+        })
+        .collect()
+}
+
+fn file_name(r: &RigRecord) -> &str {
+    r.path.rsplit('/').next().unwrap_or(&r.path)
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let flag = |f: &str| args.iter().any(|a| a == f);
+    let rig_filter = args
+        .iter()
+        .position(|a| a == "--rig")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
+    let model_dir = args
+        .iter()
+        .enumerate()
+        .find(|(i, a)| !a.starts_with("--") && (*i == 0 || args[i - 1] != "--rig"))
+        .map(|(_, a)| a);
+    if flag("--deaths") || flag("--library") {
+        let ds = load_or_build(
+            "../shared/data/rigs".as_ref(),
+            "cache".as_ref(),
+            &BuildOptions::default(),
+            false,
+        )?;
+        if flag("--deaths") {
+            deaths(&ds.rigs);
+        } else {
+            library(&ds.rigs)?;
+        }
+        return Ok(());
+    }
+    let (ds, loaded) = match model_dir {
+        Some(dir) => {
+            let (ds, m) = common::dataset_and_model(dir.as_ref())?;
+            (ds, Some(m))
+        }
+        None => (
+            load_or_build(
+                "../shared/data/rigs".as_ref(),
+                "cache".as_ref(),
+                &BuildOptions::default(),
+                false,
+            )?,
+            None,
+        ),
+    };
+    let chosen = ds.rigs.iter().filter(|r| match &rig_filter {
+        Some(f) => file_name(r).contains(f.as_str()),
+        None => r.split == Split::Dev,
+    });
+    for (ri, r) in chosen.enumerate() {
+        let rest = vec3s(&r.rest);
+        let gt = frames(r);
+        let (t, rigid, resid) = rigid_shares(&rest, &gt);
+        let clips: Vec<String> = r
+            .clips
+            .iter()
+            .map(|c| {
+                let part = rigid_shares(&rest, &gt[c.start..c.start + c.len]).0;
+                let share = part * c.len as f32 / gt.len() as f32;
+                format!(
+                    "{} {:.0}%",
+                    c.name.rsplit('|').next().unwrap_or(&c.name),
+                    100.0 * share / t
+                )
+            })
+            .collect();
+        println!(
+            "{:<20} gt: tr {t:.4} rigid {rigid:.0}% non-rigid {resid:.0}% | within clips: {}",
+            file_name(r),
+            clips.join(", ")
+        );
+        if let Some(loaded) = &loaded {
+            let prep = Arc::new(r.prepare(loaded)?);
+            let n = r.rest.len();
+            let sp = loaded.card.meta.sigma_p;
+            let x = diffusion::sample(
+                &loaded.model,
+                &prep,
+                200,
+                Sampler::Ddim {
+                    steps: 25,
+                    eta: 0.0,
+                },
+                7 + ri as u64,
+            )?;
+            let samples: Vec<Vec<Vec3>> = x
+                .chunks(n * 3)
+                .map(|c| {
+                    (0..n)
+                        .map(|j| rest[j] + Vec3::new(c[j * 3], c[j * 3 + 1], c[j * 3 + 2]) * sp)
+                        .collect()
+                })
+                .collect();
+            let (ts, rs, ns) = rigid_shares(&rest, &samples);
+            let turned = |poses: &[Vec<Vec3>]| {
+                poses
+                    .iter()
+                    .filter(|s| Quat::from_mat3(&fit_rigid(&rest, s).0).to_axis_angle().1 > 0.5)
+                    .count()
+            };
+            println!(
+                "{:<20} gt: {:.0}% of frames turned > 0.5 rad",
+                "",
+                100.0 * turned(&gt) as f32 / gt.len().max(1) as f32
+            );
+            let big = turned(&samples);
+            println!(
+                "{:<20} model: tr {ts:.4} ({:.2} of gt) rigid {rs:.0}% non-rigid {ns:.0}%; {big} of 200 turned > 0.5 rad",
+                "",
+                ts / t
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Prints the rotation axis and angle of the last frame of every clip named like a death.
+fn deaths(rigs: &[RigRecord]) {
+    for r in rigs {
+        let rest = vec3s(&r.rest);
+        let gt = frames(r);
+        for c in r
+            .clips
+            .iter()
+            .filter(|c| c.name.to_lowercase().contains("death"))
+        {
+            let (rot, _) = fit_rigid(&rest, &gt[c.start + c.len - 1]);
+            let (axis, angle) = Quat::from_mat3(&rot).to_axis_angle();
+            println!(
+                "{:?}\t{}\t{}\t{}\taxis ({:+.2}, {:+.2}, {:+.2})\t{:.0}°",
+                r.split,
+                r.family,
+                file_name(r),
+                c.name,
+                axis.x,
+                axis.y,
+                axis.z,
+                angle.to_degrees()
+            );
+        }
+    }
+}
+
+/// Scores the rest pose moved by random training frames' rigid rotations on every dev rig.
+fn library(rigs: &[RigRecord]) -> anyhow::Result<()> {
+    let mut rotations = Vec::new();
+    for r in rigs.iter().filter(|r| r.split == Split::Train) {
+        let rest = vec3s(&r.rest);
+        rotations.extend(frames(r).iter().map(|p| fit_rigid(&rest, p).0));
+    }
+    println!("{} training frames", rotations.len());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut ratios = Vec::new();
+    for r in rigs.iter().filter(|r| r.split == Split::Dev) {
+        let rest = vec3s(&r.rest);
+        let rc = centroid(&rest);
+        let gt: Vec<Vec<[f32; 3]>> = frames(r)
+            .iter()
+            .map(|p| p.iter().map(|v| v.to_array()).collect())
+            .collect();
+        let moved: Vec<Vec<[f32; 3]>> = (0..200)
+            .map(|_| {
+                let rot = rotations[rng.random_range(0..rotations.len())];
+                rest.iter()
+                    .map(|a| (rot * (*a - rc) + rc).to_array())
+                    .collect()
+            })
+            .collect();
+        let s = score(&moved, &gt, &r.rest, &r.parents, 1)?;
+        let best = score_baselines(&r.rest, &r.parents, &gt, 1)?
+            .into_iter()
+            .filter(|(k, _)| matches!(k, Baseline::Gaussian | Baseline::RandomRotations))
+            .map(|(_, s)| s.fsd)
+            .fold(f64::INFINITY, f64::min);
+        ratios.push(s.fsd / best);
+        println!(
+            "{:<20} FSD ratio {:.3} spread {:.2} precision {:.2} recall {:.2}",
+            file_name(r),
+            s.fsd / best,
+            s.spread,
+            s.precision,
+            s.recall
+        );
+    }
+    println!("geometric mean FSD ratio {:.3}", geometric_mean(&ratios)?);
+    Ok(())
+}
