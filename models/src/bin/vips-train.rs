@@ -88,6 +88,10 @@ struct Args {
     /// Standard deviation of the tilt angle, in radians.
     #[arg(long, default_value_t = 0.3)]
     tilt_sigma: f32,
+    /// Probability per row of rolling the whole pose onto its side (63°–90° about the rest
+    /// pose's long horizontal axis, either side; floor contact kept).
+    #[arg(long, default_value_t = 0.0)]
+    fall: f32,
     /// The largest random yaw about +Y, in degrees: each row turns by a uniform angle in
     /// [−D, D]. 180 turns every row to any heading; 0 keeps the assets' own facing (glTF
     /// assets face +Z).
@@ -147,6 +151,7 @@ fn main() -> anyhow::Result<()> {
         ("--proportions", args.proportions),
         ("--topology", args.topology),
         ("--tilt", args.tilt),
+        ("--fall", args.fall),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
     ] {
@@ -251,6 +256,7 @@ fn main() -> anyhow::Result<()> {
     cfg.low_t_levels = args.low_t_levels;
     cfg.augment.tilt = args.tilt;
     cfg.augment.tilt_sigma = args.tilt_sigma;
+    cfg.augment.fall = args.fall;
     cfg.augment.yaw = args.yaw_degrees > 0.0;
     // 180 maps to π exactly, so the full turn keeps its old random draws.
     cfg.augment.yaw_range = if args.yaw_degrees >= 180.0 {

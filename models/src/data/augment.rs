@@ -62,6 +62,11 @@ pub struct AugmentOptions {
     pub tilt: f32,
     /// Standard deviation of the tilt angle, in radians.
     pub tilt_sigma: f32,
+    /// Probability that a sample's pose falls over onto its side ([`fall_pose`]): nearly
+    /// every family's clips hold a death or knock-down, and it carries much of their pose
+    /// variance, but an unseen skeleton never falls unless training shows falls beyond the
+    /// families that have them.
+    pub fall: f32,
 }
 
 impl Default for AugmentOptions {
@@ -76,6 +81,7 @@ impl Default for AugmentOptions {
             proportion_sigma: 0.2,
             tilt: 0.0,
             tilt_sigma: 0.3,
+            fall: 0.0,
         }
     }
 }
@@ -232,6 +238,33 @@ pub fn tilt_pose(sample: &mut Sample, heading: f32, angle: f32) {
     }
 }
 
+/// The heading (radians from +X towards +Z) of the rest pose's longest horizontal extent: the
+/// principal axis of its nodes' (x, z) spread. A body lies down by rolling about it (a
+/// quadruped about its spine, a biped about its shoulder line).
+pub fn long_axis_heading(rest: &[Vec3]) -> f32 {
+    let n = rest.len().max(1) as f32;
+    let (mx, mz) = rest
+        .iter()
+        .fold((0.0, 0.0), |(x, z), p| (x + p.x / n, z + p.z / n));
+    let (mut sxx, mut szz, mut sxz) = (0.0f32, 0.0f32, 0.0f32);
+    for p in rest {
+        let (dx, dz) = (p.x - mx, p.z - mz);
+        sxx += dx * dx;
+        szz += dz * dz;
+        sxz += dx * dz;
+    }
+    // The principal direction of a 2 × 2 covariance is at half the angle atan2(2 sxz, sxx − szz).
+    0.5 * (2.0 * sxz).atan2(sxx - szz)
+}
+
+/// Rolls the posed skeleton onto its side: [`tilt_pose`] about the rest pose's long
+/// horizontal axis ([`long_axis_heading`]) by `angle` radians (the sign picks the side), with
+/// the floor contact kept.
+pub fn fall_pose(sample: &mut Sample, angle: f32) {
+    let heading = long_axis_heading(&sample.rest);
+    tilt_pose(sample, heading, angle);
+}
+
 /// The lowest y of `points` (+∞ for none).
 fn lowest_y(points: &[Vec3]) -> f32 {
     points.iter().map(|p| p.y).fold(f32::INFINITY, f32::min)
@@ -328,6 +361,13 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
         let angle: f32 = rng.sample::<f32, _>(rand_distr::StandardNormal) * opts.tilt_sigma;
         tilt_pose(sample, heading, angle);
     }
+    // Guarded like the tilt, so runs without falls repeat their old random draws.
+    if opts.fall > 0.0 && rng.random::<f32>() < opts.fall {
+        // Lying down: between about 63° and 90°, to either side.
+        let angle = rng.random_range(0.35 * std::f32::consts::PI..=0.5 * std::f32::consts::PI);
+        let side = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        fall_pose(sample, side * angle);
+    }
     let yaw = if opts.yaw && opts.yaw_range >= std::f32::consts::PI {
         // The full turn draws as it did before `yaw_range` existed, so old runs repeat.
         rng.random_range(0.0..std::f32::consts::TAU)
@@ -407,6 +447,39 @@ mod tests {
         let mut s = chain();
         assert_eq!(augment(&mut s, &opts(0.0), &mut rng), 0.0);
         assert_eq!(s, chain());
+    }
+
+    #[test]
+    fn a_fall_rolls_about_the_long_axis_and_keeps_the_floor() {
+        // A "quadruped" lying along Z: its long horizontal axis is Z (heading ±π/2).
+        let rest = vec![
+            Vec3::new(0.0, 1.0, -2.0),
+            Vec3::new(0.0, 1.0, 2.0),
+            Vec3::new(0.3, 0.0, -2.0),
+            Vec3::new(0.3, 0.0, 2.0),
+        ];
+        let heading = long_axis_heading(&rest);
+        assert!(
+            (heading.abs() - std::f32::consts::FRAC_PI_2).abs() < 1e-4,
+            "{heading}"
+        );
+        let mut s = Sample {
+            rest: rest.clone(),
+            parents: vec![None, Some(0), Some(0), Some(1)],
+            mesh: None,
+            names: None,
+            offsets: vec![Vec3::ZERO; 4],
+        };
+        fall_pose(&mut s, std::f32::consts::FRAC_PI_2);
+        let posed = s.posed();
+        // Rolled about Z: z is kept, the body's height turns into width, the floor stays.
+        for (p, r) in posed.iter().zip(&rest) {
+            assert!((p.z - r.z).abs() < 1e-4, "{p} from {r}");
+        }
+        assert!((lowest_y(&posed) - lowest_y(&rest)).abs() < 1e-5);
+        let height = posed.iter().map(|p| p.y).fold(f32::MIN, f32::max) - lowest_y(&posed);
+        assert!((height - 0.3).abs() < 1e-4, "lying down, height {height}");
+        assert_eq!(s.rest, rest, "the rest pose (and so the features) stay");
     }
 
     #[test]
