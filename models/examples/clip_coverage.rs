@@ -12,8 +12,6 @@
 //! `vips-eval`'s defaults. Offsets are in the normalised frame (bbox diagonal 1).
 mod common;
 use models::data::split::Split;
-use models::diffusion::{self, Sampler};
-use std::sync::Arc;
 /// RMS distance between two poses' nodes.
 fn rms(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
     (a.iter()
@@ -28,28 +26,9 @@ fn main() -> anyhow::Result<()> {
         .nth(1)
         .ok_or_else(|| anyhow::anyhow!("usage: clip_coverage MODEL_DIR"))?;
     let (ds, loaded) = common::dataset_and_model(dir.as_ref())?;
-    let sp = loaded.card.meta.sigma_p;
     for (ri, r) in ds.rigs.iter().filter(|r| r.split == Split::Dev).enumerate() {
-        let prep = Arc::new(r.prepare(&loaded)?);
         let n = r.rest.len();
-        let x = diffusion::sample(
-            &loaded.model,
-            &prep,
-            200,
-            Sampler::Ddim {
-                steps: 25,
-                eta: 0.0,
-            },
-            7 + ri as u64,
-        )?;
-        let samples: Vec<Vec<[f32; 3]>> = x
-            .chunks(n * 3)
-            .map(|c| {
-                (0..n)
-                    .map(|j| std::array::from_fn(|k| c[j * 3 + k] * sp))
-                    .collect()
-            })
-            .collect();
+        let samples = common::ddim_offsets(&loaded, r, 200, 7 + ri as u64)?;
         let zero = vec![[0f32; 3]; n];
         let mut sn: Vec<f32> = samples.iter().map(|s| rms(s, &zero)).collect();
         sn.sort_by(f32::total_cmp);

@@ -25,12 +25,10 @@
 //! normalised frame (bbox diagonal 1).
 mod common;
 use glam::{Mat3, Quat, Vec3};
+use models::data::RigRecord;
 use models::data::split::Split;
-use models::data::{BuildOptions, RigRecord, load_or_build};
-use models::diffusion::{self, Sampler};
 use models::eval::{Baseline, geometric_mean, score, score_baselines};
 use rand::{Rng, SeedableRng};
-use std::sync::Arc;
 
 /// The rotation nearest to `m` (its polar factor), by Newton's iteration; the identity when
 /// `m` is singular or a reflection.
@@ -117,10 +115,9 @@ fn vec3s(p: &[[f32; 3]]) -> Vec<Vec3> {
     p.iter().map(|v| Vec3::from(*v)).collect()
 }
 
-/// The rig's ground-truth frames as positions.
-fn frames(r: &RigRecord) -> Vec<Vec<Vec3>> {
-    let rest = vec3s(&r.rest);
-    r.offsets
+/// Poses from offset fields: `rest` plus each set of `offsets`.
+fn posed(rest: &[Vec3], offsets: &[Vec<[f32; 3]>]) -> Vec<Vec<Vec3>> {
+    offsets
         .iter()
         .map(|o| {
             rest.iter()
@@ -129,6 +126,11 @@ fn frames(r: &RigRecord) -> Vec<Vec<Vec3>> {
                 .collect()
         })
         .collect()
+}
+
+/// The rig's ground-truth frames as positions.
+fn frames(r: &RigRecord) -> Vec<Vec<Vec3>> {
+    posed(&vec3s(&r.rest), &r.offsets)
 }
 
 fn file_name(r: &RigRecord) -> &str {
@@ -149,12 +151,7 @@ fn main() -> anyhow::Result<()> {
         .find(|(i, a)| !a.starts_with("--") && (*i == 0 || args[i - 1] != "--rig"))
         .map(|(_, a)| a);
     if flag("--deaths") || flag("--library") {
-        let ds = load_or_build(
-            "../shared/data/rigs".as_ref(),
-            "cache".as_ref(),
-            &BuildOptions::default(),
-            false,
-        )?;
+        let ds = common::dataset()?;
         if flag("--deaths") {
             deaths(&ds.rigs);
         } else {
@@ -167,15 +164,7 @@ fn main() -> anyhow::Result<()> {
             let (ds, m) = common::dataset_and_model(dir.as_ref())?;
             (ds, Some(m))
         }
-        None => (
-            load_or_build(
-                "../shared/data/rigs".as_ref(),
-                "cache".as_ref(),
-                &BuildOptions::default(),
-                false,
-            )?,
-            None,
-        ),
+        None => (common::dataset()?, None),
     };
     let chosen = ds.rigs.iter().filter(|r| match &rig_filter {
         Some(f) => file_name(r).contains(f.as_str()),
@@ -204,27 +193,7 @@ fn main() -> anyhow::Result<()> {
             clips.join(", ")
         );
         if let Some(loaded) = &loaded {
-            let prep = Arc::new(r.prepare(loaded)?);
-            let n = r.rest.len();
-            let sp = loaded.card.meta.sigma_p;
-            let x = diffusion::sample(
-                &loaded.model,
-                &prep,
-                200,
-                Sampler::Ddim {
-                    steps: 25,
-                    eta: 0.0,
-                },
-                7 + ri as u64,
-            )?;
-            let samples: Vec<Vec<Vec3>> = x
-                .chunks(n * 3)
-                .map(|c| {
-                    (0..n)
-                        .map(|j| rest[j] + Vec3::new(c[j * 3], c[j * 3 + 1], c[j * 3 + 2]) * sp)
-                        .collect()
-                })
-                .collect();
+            let samples = posed(&rest, &common::ddim_offsets(loaded, r, 200, 7 + ri as u64)?);
             let (ts, rs, ns) = rigid_shares(&rest, &samples);
             let turned = |poses: &[Vec<Vec3>]| {
                 poses
