@@ -64,8 +64,8 @@ pub struct AugmentOptions {
     pub tilt_sigma: f32,
     /// Probability that a sample's pose falls over onto its side ([`fall_pose`]): nearly
     /// every family's clips hold a death or knock-down, and it carries much of their pose
-    /// variance, but an unseen skeleton never falls unless training shows falls beyond the
-    /// families that have them.
+    /// variance, but a model trained without this rarely makes an unseen skeleton fall (the
+    /// falls it learns stay with the families that have them).
     pub fall: f32,
 }
 
