@@ -15,6 +15,8 @@
 //! target/release/examples/rigid_motion --library    # a baseline: rest + training rigid motions
 //! RAYON_NUM_THREADS=1 target/release/examples/rigid_motion MODEL_DIR --rig Horse  # any split
 //! ```
+//! `--no-mesh` samples with the mesh features dropped (as training's mesh dropout does): a
+//! test of whether an unseen rig's mesh features are what narrows its samples.
 //! `--rig SUBSTRING` takes the rigs of any split whose file name contains it, in place of the
 //! dev rigs (a training rig is then in distribution: a check, not an evaluation).
 //! `--library` scores, on every dev rig, the rest pose moved by the rigid motions of 200
@@ -193,6 +195,16 @@ fn main() -> anyhow::Result<()> {
             clips.join(", ")
         );
         if let Some(loaded) = &loaded {
+            let unmeshed;
+            let r = if flag("--no-mesh") {
+                unmeshed = RigRecord {
+                    mesh: None,
+                    ..r.clone()
+                };
+                &unmeshed
+            } else {
+                r
+            };
             let samples = posed(&rest, &common::ddim_offsets(loaded, r, 200, 7 + ri as u64)?);
             let (ts, rs, ns) = rigid_shares(&rest, &samples);
             let turned = |poses: &[Vec<Vec3>]| {

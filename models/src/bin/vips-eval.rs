@@ -46,6 +46,9 @@ struct Args {
     /// DDIM steps (also used for inversion and edits).
     #[arg(long, default_value_t = 25)]
     steps: usize,
+    /// DDIM η, in [0, 1]: 0 is deterministic, 1 adds the ancestral (DDPM-like) noise.
+    #[arg(long, default_value_t = 0.0)]
+    eta: f32,
     /// Samples per rig.
     #[arg(long, default_value_t = 200)]
     count: usize,
@@ -91,10 +94,15 @@ fn main() -> anyhow::Result<()> {
         "ddpm" => SamplerSpec::Ddpm,
         "ddim" => SamplerSpec::Ddim {
             steps: args.steps,
-            eta: 0.0,
+            eta: args.eta,
         },
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
+    anyhow::ensure!(
+        args.eta.is_finite() && (0.0..=1.0).contains(&args.eta),
+        "--eta: {} is not in [0, 1]",
+        args.eta
+    );
     let split = match args.split.as_str() {
         "dev" => Split::Dev,
         "train" => Split::Train,
