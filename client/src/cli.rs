@@ -164,9 +164,9 @@ struct SampleArgs {
     /// DDIM steps (0 = server default).
     #[arg(long, default_value_t = 0)]
     steps: u32,
-    /// DDIM eta.
-    #[arg(long, default_value_t = 0.0)]
-    eta: f32,
+    /// DDIM η in [0, 1] (unset = the server default, tuned to its weights).
+    #[arg(long)]
+    eta: Option<f32>,
     /// Bone-length guidance strength over the last steps, 0..=8 (0 = the plain sampler;
     /// unset = the server default).
     #[arg(long)]
@@ -525,7 +525,7 @@ fn service_info_json(i: &pb::ServiceInfo) -> serde_json::Value {
         "defaults": {"count": d.count, "sampler": pb::Sampler::try_from(d.sampler).map(|s| s.as_str_name()).unwrap_or("?"),
                      "ddim_steps": d.ddim_steps, "invert_steps": d.invert_steps, "edit_steps": d.edit_steps,
                      "edit_strength": d.edit_strength, "frames": d.frames, "chunk_size": d.chunk_size,
-                     "bone_guidance": d.bone_guidance},
+                     "bone_guidance": d.bone_guidance, "ddim_eta": d.ddim_eta},
     })
 }
 

@@ -321,7 +321,8 @@ impl Templates {
                 seed: 0,
                 sampler: sampler as i32,
                 steps: s.steps,
-                eta: 0.0,
+                // The server's default η: the load test measures the service as callers get it.
+                eta: None,
                 output: None,
                 chunk_size: 0,
                 bone_guidance: s.bone_guidance,

@@ -358,6 +358,7 @@ fn weights_round_trip_through_dir_and_bytes() {
     let mut meta = ModelMeta::untrained(cfg.feature_dim);
     meta.sigma_p = 0.042;
     meta.feature_mean[3] = 0.5;
+    meta.ddim_eta = 0.75;
     let dir = tempfile::tempdir().unwrap();
     weights::save(&varmap, &cfg, &meta, dir.path()).unwrap();
     let loaded = weights::load_dir(dir.path(), &Device::Cpu).unwrap();
@@ -397,6 +398,21 @@ fn weights_round_trip_through_dir_and_bytes() {
     let json = serde_json::to_vec(&card).unwrap();
     let e = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap_err();
     assert!(e.to_string().contains("config needs"), "{e}");
+
+    // The card's DDIM η: out of [0, 1] is refused by name; a card from before it reads as 0.
+    let mut card = weights::ModelCard {
+        config: cfg.clone(),
+        meta: card.meta,
+    };
+    card.meta.ddim_eta = 1.5;
+    let json = serde_json::to_vec(&card).unwrap();
+    let e = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap_err();
+    assert!(e.to_string().contains("meta.ddim_eta"), "{e}");
+    let mut old = serde_json::to_value(&card).unwrap();
+    old["meta"].as_object_mut().unwrap().remove("ddim_eta");
+    let json = serde_json::to_vec(&old).unwrap();
+    let loaded = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap();
+    assert_eq!(loaded.card.meta.ddim_eta, 0.0);
     assert!(weights::load_bytes(b"not safetensors", None, &Device::Cpu).is_err());
 }
 

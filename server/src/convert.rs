@@ -284,23 +284,23 @@ fn glb_bytes(field: &str, bytes: Vec<u8>) -> Result<Arc<[u8]>, RequestError> {
 fn sampler(
     kind: i32,
     steps: u32,
-    eta: f32,
+    eta: Option<f32>,
     limits: &Limits,
     defaults: &Defaults,
 ) -> Result<SamplerSpec, RequestError> {
     let kind = pb::Sampler::try_from(kind)
         .map_err(|_| RequestError::invalid("sampler", format!("unknown value {kind}")))?;
-    if !eta.is_finite() || !(0.0..=1.0).contains(&eta) {
+    if let Some(eta) = eta.filter(|e| !(e.is_finite() && (0.0..=1.0).contains(e))) {
         return Err(RequestError::invalid(
             "eta",
             format!("{eta} is not in [0, 1]"),
         ));
     }
     Ok(match kind {
-        pb::Sampler::Unspecified if steps == 0 && eta == 0.0 => defaults.sampler,
+        pb::Sampler::Unspecified if steps == 0 && eta.is_none() => defaults.sampler,
         pb::Sampler::Unspecified | pb::Sampler::Ddim => SamplerSpec::Ddim {
             steps: steps_or_default("steps", steps, defaults.ddim_steps, limits)?,
-            eta,
+            eta: eta.unwrap_or(defaults.ddim_eta),
         },
         pb::Sampler::Ddpm => SamplerSpec::Ddpm,
     })
@@ -536,6 +536,7 @@ pub fn service_info(meta: &ModelMeta, limits: &Limits, defaults: &Defaults) -> p
             count: u32_of(defaults.count),
             sampler: pb_sampler(&defaults.sampler) as i32,
             ddim_steps: u32_of(defaults.ddim_steps),
+            ddim_eta: defaults.ddim_eta,
             invert_steps: u32_of(defaults.invert_steps),
             edit_steps: u32_of(defaults.edit_steps),
             edit_strength: defaults.edit_strength,

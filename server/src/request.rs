@@ -104,6 +104,8 @@ pub struct Defaults {
     pub sampler: SamplerSpec,
     /// DDIM steps when unset.
     pub ddim_steps: usize,
+    /// DDIM η when unset: the model card's tuned value ([`models::net::ModelMeta::ddim_eta`]).
+    pub ddim_eta: f32,
     /// Inversion steps.
     pub invert_steps: usize,
     /// ProjectEdit steps.
@@ -120,7 +122,22 @@ pub struct Defaults {
     pub bone_guidance: f32,
 }
 
+impl Defaults {
+    /// The defaults for weights whose card is `meta`: DDIM-25 with the card's η.
+    pub fn for_model(meta: &models::net::ModelMeta) -> Defaults {
+        Defaults {
+            sampler: SamplerSpec::Ddim {
+                steps: 25,
+                eta: meta.ddim_eta,
+            },
+            ddim_eta: meta.ddim_eta,
+            ..Defaults::default()
+        }
+    }
+}
+
 impl Default for Defaults {
+    /// Deterministic DDIM-25 (η 0), for weights without a tuned η.
     fn default() -> Defaults {
         Defaults {
             count: 1,
@@ -129,6 +146,7 @@ impl Default for Defaults {
                 eta: 0.0,
             },
             ddim_steps: 25,
+            ddim_eta: 0.0,
             invert_steps: 25,
             edit_steps: 25,
             edit_strength: 1.0,

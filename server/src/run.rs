@@ -150,7 +150,7 @@ pub async fn start_with_model(config: Config, space: PoseSpace) -> Result<Server
         store,
         worker: worker.clone(),
         limits: limits.clone(),
-        defaults: Defaults::default(),
+        defaults: Defaults::for_model(&meta),
         meta,
         metrics: metrics.clone(),
         admission: Arc::new(Semaphore::new(config.max_in_flight.max(1))),

@@ -75,7 +75,7 @@ async fn bad_inputs_name_their_field() {
     r.sampler = 9;
     assert!(message(&client.sample(r).await.unwrap_err()).starts_with("sampler: "));
     let mut r = sample_req(&info.rig_id, 1, 0, 2);
-    r.eta = f32::NAN;
+    r.eta = Some(f32::NAN);
     assert!(message(&client.sample(r).await.unwrap_err()).starts_with("eta: "));
     for bad in [-1.0, f32::NAN, 1e6] {
         let mut r = sample_req(&info.rig_id, 1, 0, 2);

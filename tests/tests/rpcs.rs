@@ -41,6 +41,18 @@ async fn every_rpc_round_trips() {
         defaults.bone_guidance,
         models::pose_space::DEFAULT_BONE_GUIDANCE
     );
+    // The DDIM η default comes from the weights' card, and an unset η samples with it.
+    assert_eq!(defaults.ddim_eta, default.meta().ddim_eta);
+    let mut unset = sample_req(&info.rig_id, 2, 5, 4);
+    unset.eta = None;
+    let mut named = sample_req(&info.rig_id, 2, 5, 4);
+    named.eta = Some(defaults.ddim_eta);
+    let (unset, named) = (client.sample(unset).await, client.sample(named).await);
+    assert_eq!(
+        unset.expect("unset eta").poses,
+        named.expect("the default eta").poses,
+        "an unset eta is the default eta"
+    );
 
     // The bone-length guidance reaches the model: switching it off changes the poses.
     let guided = client.sample(sample_req(&info.rig_id, 2, 3, 4)).await;

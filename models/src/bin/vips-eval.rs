@@ -46,9 +46,10 @@ struct Args {
     /// DDIM steps (also used for inversion and edits).
     #[arg(long, default_value_t = 25)]
     steps: usize,
-    /// DDIM η, in [0, 1]: 0 is deterministic, 1 adds the ancestral (DDPM-like) noise.
-    #[arg(long, default_value_t = 0.0)]
-    eta: f32,
+    /// DDIM η, in [0, 1]: 0 is deterministic, 1 adds the ancestral (DDPM-like) noise. The
+    /// model card's `ddim_eta` (what the service samples with) when absent.
+    #[arg(long)]
+    eta: Option<f32>,
     /// Samples per rig.
     #[arg(long, default_value_t = 200)]
     count: usize,
@@ -90,19 +91,19 @@ fn main() -> anyhow::Result<()> {
     };
     let sigma = space.meta().sigma_p;
     let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), false)?;
+    let eta = args.eta.unwrap_or(space.meta().ddim_eta);
+    anyhow::ensure!(
+        eta.is_finite() && (0.0..=1.0).contains(&eta),
+        "--eta: {eta} is not in [0, 1]"
+    );
     let sampler = match args.sampler.as_str() {
         "ddpm" => SamplerSpec::Ddpm,
         "ddim" => SamplerSpec::Ddim {
             steps: args.steps,
-            eta: args.eta,
+            eta,
         },
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
-    anyhow::ensure!(
-        args.eta.is_finite() && (0.0..=1.0).contains(&args.eta),
-        "--eta: {} is not in [0, 1]",
-        args.eta
-    );
     let split = match args.split.as_str() {
         "dev" => Split::Dev,
         "train" => Split::Train,
@@ -320,6 +321,11 @@ fn main() -> anyhow::Result<()> {
         "Model: {} {} ({} steps; σ_P {:.5}). Notes: {}\n",
         meta.name, meta.version, meta.train_steps, sigma, meta.notes
     )?;
+    let sampler_text = match sampler {
+        SamplerSpec::Ddpm => "DDPM (every one of the T steps)".to_string(),
+        SamplerSpec::Ddim { steps, eta } => format!("DDIM, {steps} steps, η {eta}"),
+    };
+    writeln!(md, "Sampler of the distribution rows: {sampler_text}.\n")?;
     writeln!(
         md,
         "Distribution metrics use {} samples per rig against every ground-truth frame of that rig \

@@ -32,9 +32,9 @@ struct Args {
     /// DDIM steps.
     #[arg(long, default_value_t = 25)]
     steps: usize,
-    /// DDIM eta.
-    #[arg(long, default_value_t = 0.0)]
-    eta: f32,
+    /// DDIM η in [0, 1]; the model card's `ddim_eta` (the weights' tuned default) when absent.
+    #[arg(long)]
+    eta: Option<f32>,
     /// Bone-length guidance strength over the last steps (0 = the plain sampler)
     #[arg(long, default_value_t = DEFAULT_BONE_GUIDANCE)]
     bone_guidance: f32,
@@ -53,11 +53,15 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     // SAFETY: set before any other thread starts.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    let space = match &args.model {
+        Some(dir) => PoseSpace::load_dir(dir)?,
+        None => PoseSpace::load_default()?,
+    };
     let sampler = match args.sampler.as_str() {
         "ddpm" => SamplerSpec::Ddpm,
         "ddim" => SamplerSpec::Ddim {
             steps: args.steps,
-            eta: args.eta,
+            eta: args.eta.unwrap_or(space.meta().ddim_eta),
         },
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
@@ -67,10 +71,6 @@ fn main() -> anyhow::Result<()> {
     for w in &rig.warnings {
         eprintln!("warning [{}]: {}", w.code, w.message);
     }
-    let space = match &args.model {
-        Some(dir) => PoseSpace::load_dir(dir)?,
-        None => PoseSpace::load_default()?,
-    };
     let prepared = space.prepare(rig.clone())?;
     let out = space.run(
         &prepared,

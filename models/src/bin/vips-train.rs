@@ -137,6 +137,10 @@ struct Args {
     /// Threads for the tensor kernels.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// The DDIM η written into the model card as the weights' default sampler setting, in
+    /// [0, 1] (chosen by evaluating the dev run: `vips-eval --sampler ddim --eta E`).
+    #[arg(long, default_value_t = 0.0)]
+    ddim_eta: f32,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -174,6 +178,11 @@ fn main() -> anyhow::Result<()> {
         args.yaw_degrees.is_finite() && (0.0..=180.0).contains(&args.yaw_degrees),
         "--yaw-degrees {} must be an angle in [0, 180]",
         args.yaw_degrees
+    );
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.ddim_eta),
+        "--ddim-eta {} is not in [0, 1]",
+        args.ddim_eta
     );
     anyhow::ensure!(
         (1..=100).contains(&args.low_t_levels),
@@ -280,7 +289,7 @@ fn main() -> anyhow::Result<()> {
         ds.report.frames,
         std::env::args().skip(1).collect::<Vec<_>>().join(" ")
     );
-    trainer.export(&args.out.join("model"), &notes)?;
+    trainer.export(&args.out.join("model"), &notes, args.ddim_eta)?;
     eprintln!("wrote {}", args.out.join("model").display());
     Ok(())
 }

@@ -257,6 +257,12 @@ pub struct ModelMeta {
     /// ([`crate::features::model_features`]). Absent (false) in cards from before names.
     #[serde(default)]
     pub name_features: bool,
+    /// The DDIM η these weights sample with when a caller names no sampler settings: the
+    /// value their dev evaluation chose (`models/MODEL_CARD.md`, "Sampler default"). It
+    /// belongs to the weights because it is tuned to them: η = 1 suits weights trained with
+    /// falls, η = 0 those without. Absent (0: deterministic DDIM) in cards from before it.
+    #[serde(default)]
+    pub ddim_eta: f32,
 }
 
 impl ModelMeta {
@@ -271,6 +277,7 @@ impl ModelMeta {
             train_steps: 0,
             notes: String::new(),
             name_features: false,
+            ddim_eta: 0.0,
         }
     }
 
@@ -281,6 +288,12 @@ impl ModelMeta {
             return bad(
                 "meta.sigma_p",
                 format!("{} must be finite and > 0", self.sigma_p),
+            );
+        }
+        if !(self.ddim_eta.is_finite() && (0.0..=1.0).contains(&self.ddim_eta)) {
+            return bad(
+                "meta.ddim_eta",
+                format!("{} is not in [0, 1]", self.ddim_eta),
             );
         }
         if self.feature_mean.len() != cfg.feature_dim {

@@ -687,11 +687,13 @@ impl Trainer {
         Ok(())
     }
 
-    /// Writes the EMA weights with their card to `out` (the shippable model).
-    pub fn export(&self, out: &Path, notes: &str) -> Result<(), TrainError> {
+    /// Writes the EMA weights with their card to `out` (the shippable model); `ddim_eta` is
+    /// the card's default DDIM η ([`ModelMeta::ddim_eta`]).
+    pub fn export(&self, out: &Path, notes: &str, ddim_eta: f32) -> Result<(), TrainError> {
         let mut meta = self.meta.clone();
         meta.train_steps = self.opt.step;
         meta.notes = notes.to_string();
+        meta.ddim_eta = ddim_eta;
         weights::save_tensors(&self.ema.tensors(), &self.cfg.model, &meta, out)?;
         Ok(())
     }

@@ -69,7 +69,7 @@ pub fn sample_req(rig: &str, count: u32, seed: u64, steps: u32) -> pb::SampleReq
         seed,
         sampler: pb::Sampler::Ddim as i32,
         steps,
-        eta: 0.0,
+        eta: Some(0.0),
         output: None,
         chunk_size: 0,
         bone_guidance: None,
