@@ -258,7 +258,7 @@ pub struct ModelMeta {
     #[serde(default)]
     pub name_features: bool,
     /// The DDIM η these weights sample with when a caller names no sampler settings: the
-    /// value their dev evaluation chose (`models/MODEL_CARD.md`, "Sampler default"). It
+    /// value their dev evaluation chose (`models/MODEL_CARD.md`, "Session-10 experiments"). It
     /// belongs to the weights because it is tuned to them: η = 1 suits weights trained with
     /// falls, η = 0 those without. Absent (0: deterministic DDIM) in cards from before it.
     #[serde(default)]
