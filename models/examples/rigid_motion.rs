@@ -12,6 +12,7 @@
 //! cargo build --release -p vips-models --example rigid_motion
 //! RAYON_NUM_THREADS=1 target/release/examples/rigid_motion [MODEL_DIR]
 //! target/release/examples/rigid_motion --deaths     # every rig's death-clip roll axis
+//! target/release/examples/rigid_motion --deaths --clip attack  # the same for other clips
 //! target/release/examples/rigid_motion --library    # a baseline: rest + training rigid motions
 //! RAYON_NUM_THREADS=1 target/release/examples/rigid_motion MODEL_DIR --rig Horse  # any split
 //! ```
@@ -155,7 +156,12 @@ fn main() -> anyhow::Result<()> {
     if flag("--deaths") || flag("--library") {
         let ds = common::dataset()?;
         if flag("--deaths") {
-            deaths(&ds.rigs);
+            let clip = args
+                .iter()
+                .position(|a| a == "--clip")
+                .and_then(|i| args.get(i + 1))
+                .map_or("death", String::as_str);
+            deaths(&ds.rigs, &clip.to_lowercase());
         } else {
             library(&ds.rigs)?;
         }
@@ -229,20 +235,35 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Prints the rotation axis and angle of the last frame of every clip named like a death.
-fn deaths(rigs: &[RigRecord]) {
+/// Prints, for every clip whose name contains `clip` (lower case), the rotation axis and angle
+/// of its last frame and of its most-turned frame, and the largest shift of the centroid.
+fn deaths(rigs: &[RigRecord], clip: &str) {
     for r in rigs {
         let rest = vec3s(&r.rest);
         let gt = frames(r);
         for c in r
             .clips
             .iter()
-            .filter(|c| c.name.to_lowercase().contains("death"))
+            .filter(|c| c.name.to_lowercase().contains(clip))
         {
-            let (rot, _) = fit_rigid(&rest, &gt[c.start + c.len - 1]);
-            let (axis, angle) = Quat::from_mat3(&rot).to_axis_angle();
+            let fits: Vec<(Vec3, f32, f32)> = gt[c.start..c.start + c.len]
+                .iter()
+                .map(|f| {
+                    let (rot, shift) = fit_rigid(&rest, f);
+                    let (axis, angle) = Quat::from_mat3(&rot).to_axis_angle();
+                    (axis, angle, shift.length())
+                })
+                .collect();
+            let Some(&(axis, angle, _)) = fits.last() else {
+                continue;
+            };
+            let (max_axis, max_angle, _) = fits
+                .iter()
+                .copied()
+                .fold((Vec3::Y, 0.0, 0.0), |m, f| if f.1 > m.1 { f } else { m });
+            let shift = fits.iter().map(|f| f.2).fold(0.0f32, f32::max);
             println!(
-                "{:?}\t{}\t{}\t{}\taxis ({:+.2}, {:+.2}, {:+.2})\t{:.0}°",
+                "{:?}\t{}\t{}\t{}\tlast: axis ({:+.2}, {:+.2}, {:+.2}) {:.0}°\tmost: axis ({:+.2}, {:+.2}, {:+.2}) {:.0}°\tshift {:.2}",
                 r.split,
                 r.family,
                 file_name(r),
@@ -250,7 +271,12 @@ fn deaths(rigs: &[RigRecord]) {
                 axis.x,
                 axis.y,
                 axis.z,
-                angle.to_degrees()
+                angle.to_degrees(),
+                max_axis.x,
+                max_axis.y,
+                max_axis.z,
+                max_angle.to_degrees(),
+                shift
             );
         }
     }

@@ -92,6 +92,10 @@ struct Args {
     /// pose's long horizontal axis, either side; floor contact kept).
     #[arg(long, default_value_t = 0.0)]
     fall: f32,
+    /// Probability per row of turning the whole pose about the vertical through its root
+    /// (30°–120°, either way; the rest pose and features keep their facing).
+    #[arg(long, default_value_t = 0.0)]
+    turn: f32,
     /// The largest random yaw about +Y, in degrees: each row turns by a uniform angle in
     /// [−D, D]. 180 turns every row to any heading; 0 keeps the assets' own facing (glTF
     /// assets face +Z).
@@ -156,6 +160,7 @@ fn main() -> anyhow::Result<()> {
         ("--topology", args.topology),
         ("--tilt", args.tilt),
         ("--fall", args.fall),
+        ("--turn", args.turn),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
     ] {
@@ -266,6 +271,7 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.tilt = args.tilt;
     cfg.augment.tilt_sigma = args.tilt_sigma;
     cfg.augment.fall = args.fall;
+    cfg.augment.turn = args.turn;
     cfg.augment.yaw = args.yaw_degrees > 0.0;
     // 180 maps to π exactly, so the full turn keeps its old random draws.
     cfg.augment.yaw_range = if args.yaw_degrees >= 180.0 {

@@ -67,6 +67,11 @@ pub struct AugmentOptions {
     /// variance, but a model trained without this rarely makes an unseen skeleton fall (the
     /// falls it learns stay with the families that have them).
     pub fall: f32,
+    /// Probability that a sample's pose turns as a whole about the vertical through its root
+    /// ([`turn_pose`], 30°–120° either way): attacks and spins swing whole bodies round
+    /// (an unseen dinosaur's attack turns it by 100°), which the small training yaw of the
+    /// rest pose cannot teach, because it turns the character and its features together.
+    pub turn: f32,
 }
 
 impl Default for AugmentOptions {
@@ -82,6 +87,7 @@ impl Default for AugmentOptions {
             tilt: 0.0,
             tilt_sigma: 0.3,
             fall: 0.0,
+            turn: 0.0,
         }
     }
 }
@@ -224,11 +230,26 @@ pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
 /// joint keeps its height. The rest pose (and so the features) stay as they are: the sample is
 /// the same character, leaning. A sample without nodes is left untouched.
 pub fn tilt_pose(sample: &mut Sample, heading: f32, angle: f32) {
+    rotate_pose(
+        sample,
+        Quat::from_axis_angle(Vec3::new(heading.cos(), 0.0, heading.sin()), angle),
+    );
+}
+
+/// Turns the posed skeleton by `angle` radians about the vertical through the posed root; the
+/// rest pose (and so the features) stay, as in [`tilt_pose`]. A vertical turn keeps the floor
+/// contact by itself.
+pub fn turn_pose(sample: &mut Sample, angle: f32) {
+    rotate_pose(sample, Quat::from_rotation_y(angle));
+}
+
+/// Rotates the posed skeleton by `q` about the posed root and keeps its lowest joint's height;
+/// the rest pose stays. A sample without nodes is left untouched.
+fn rotate_pose(sample: &mut Sample, q: Quat) {
     let Some(root) = sample.parents.iter().position(Option::is_none) else {
         return;
     };
     let posed = sample.posed();
-    let q = Quat::from_axis_angle(Vec3::new(heading.cos(), 0.0, heading.sin()), angle);
     let pivot = posed[root];
     let tilted: Vec<Vec3> = posed.iter().map(|p| pivot + q * (*p - pivot)).collect();
     // The floor contact of the frame is kept, so a tilt reads as a lean or a fall, not a float.
@@ -368,6 +389,13 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
         let side = if rng.random::<bool>() { 1.0 } else { -1.0 };
         fall_pose(sample, side * angle);
     }
+    // Guarded like the fall, so runs without turns repeat their old random draws.
+    if opts.turn > 0.0 && rng.random::<f32>() < opts.turn {
+        let angle =
+            rng.random_range(std::f32::consts::FRAC_PI_6..=2.0 * std::f32::consts::FRAC_PI_3);
+        let side = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        turn_pose(sample, side * angle);
+    }
     let yaw = if opts.yaw && opts.yaw_range >= std::f32::consts::PI {
         // The full turn draws as it did before `yaw_range` existed, so old runs repeat.
         rng.random_range(0.0..std::f32::consts::TAU)
@@ -479,6 +507,41 @@ mod tests {
         assert!((lowest_y(&posed) - lowest_y(&rest)).abs() < 1e-5);
         let height = posed.iter().map(|p| p.y).fold(f32::MIN, f32::max) - lowest_y(&posed);
         assert!((height - 0.3).abs() < 1e-4, "lying down, height {height}");
+        assert_eq!(s.rest, rest, "the rest pose (and so the features) stay");
+    }
+
+    #[test]
+    fn a_turn_spins_the_pose_about_the_root_vertical() {
+        let rest = vec![
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 2.0),
+            Vec3::new(0.5, 0.0, 0.0),
+        ];
+        let mut s = Sample {
+            rest: rest.clone(),
+            parents: vec![None, Some(0), Some(0)],
+            mesh: None,
+            names: None,
+            offsets: vec![Vec3::ZERO; 3],
+        };
+        turn_pose(&mut s, std::f32::consts::FRAC_PI_2);
+        let posed = s.posed();
+        // A quarter turn about +Y through the root at (0, 1, 0): +Z goes to +X.
+        assert!(posed[0].distance(rest[0]) < 1e-5, "the root stays");
+        assert!(
+            posed[1].distance(Vec3::new(2.0, 1.0, 0.0)) < 1e-4,
+            "{}",
+            posed[1]
+        );
+        assert!(
+            posed[2].distance(Vec3::new(0.0, 0.0, -0.5)) < 1e-4,
+            "{}",
+            posed[2]
+        );
+        assert!(
+            (lowest_y(&posed) - lowest_y(&rest)).abs() < 1e-5,
+            "the floor stays"
+        );
         assert_eq!(s.rest, rest, "the rest pose (and so the features) stay");
     }
 
