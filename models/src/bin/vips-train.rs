@@ -92,6 +92,10 @@ struct Args {
     /// pose's long horizontal axis, either side; floor contact kept).
     #[arg(long, default_value_t = 0.0)]
     fall: f32,
+    /// Probability that a fall goes the way the shared rigs' deaths nearly all go (a
+    /// quadruped onto its left side, a biped backwards); unset: either way, even odds.
+    #[arg(long)]
+    fall_side: Option<f32>,
     /// Probability per row of turning the whole pose about the vertical through its root
     /// (30°–120°, either way; the rest pose and features keep their facing).
     #[arg(long, default_value_t = 0.0)]
@@ -161,6 +165,7 @@ fn main() -> anyhow::Result<()> {
         ("--tilt", args.tilt),
         ("--fall", args.fall),
         ("--turn", args.turn),
+        ("--fall-side", args.fall_side.unwrap_or(0.5)),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
     ] {
@@ -272,6 +277,7 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.tilt_sigma = args.tilt_sigma;
     cfg.augment.fall = args.fall;
     cfg.augment.turn = args.turn;
+    cfg.augment.fall_side = args.fall_side;
     cfg.augment.yaw = args.yaw_degrees > 0.0;
     // 180 maps to π exactly, so the full turn keeps its old random draws.
     cfg.augment.yaw_range = if args.yaw_degrees >= 180.0 {

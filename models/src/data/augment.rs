@@ -67,6 +67,10 @@ pub struct AugmentOptions {
     /// variance, but a model trained without this rarely makes an unseen skeleton fall (the
     /// falls it learns stay with the families that have them).
     pub fall: f32,
+    /// Probability that a fall goes the way nearly every fall in the shared rigs goes
+    /// ([`usual_fall_sign`]: a quadruped onto its left side, a biped backwards), or `None`
+    /// for either way with equal odds (the draws of runs from before the option).
+    pub fall_side: Option<f32>,
     /// Probability that a sample's pose turns as a whole about the vertical through its root
     /// ([`turn_pose`], 30°–120° either way): attacks and spins swing whole bodies round
     /// (an unseen dinosaur's attack turns it by 100°), which the small training yaw of the
@@ -87,6 +91,7 @@ impl Default for AugmentOptions {
             tilt: 0.0,
             tilt_sigma: 0.3,
             fall: 0.0,
+            fall_side: None,
             turn: 0.0,
         }
     }
@@ -286,6 +291,20 @@ pub fn fall_pose(sample: &mut Sample, angle: f32) {
     tilt_pose(sample, heading, angle);
 }
 
+/// The sign of the [`fall_pose`] angle that rolls `rest` the usual way of the shared rigs'
+/// death clips (`examples/rigid_motion --deaths`): about the long horizontal axis turned to
+/// point into the −X/−Z quarter, so the top tips towards +X for a body along Z (every
+/// animals-pack quadruped, the dinosaurs, the Rat) and towards −Z for one along X (most
+/// bipeds, which fall backwards).
+pub fn usual_fall_sign(rest: &[Vec3]) -> f32 {
+    let heading = long_axis_heading(rest);
+    if heading.cos() + heading.sin() > 0.0 {
+        -1.0
+    } else {
+        1.0
+    }
+}
+
 /// The lowest y of `points` (+∞ for none).
 fn lowest_y(points: &[Vec3]) -> f32 {
     points.iter().map(|p| p.y).fold(f32::INFINITY, f32::min)
@@ -386,7 +405,23 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
     if opts.fall > 0.0 && rng.random::<f32>() < opts.fall {
         // Lying down: between about 63° and 90°, to either side.
         let angle = rng.random_range(0.35 * std::f32::consts::PI..=0.5 * std::f32::consts::PI);
-        let side = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        let side = match opts.fall_side {
+            None => {
+                if rng.random::<bool>() {
+                    1.0
+                } else {
+                    -1.0
+                }
+            }
+            Some(p) => {
+                let usual = usual_fall_sign(&sample.rest);
+                if rng.random::<f32>() < p {
+                    usual
+                } else {
+                    -usual
+                }
+            }
+        };
         fall_pose(sample, side * angle);
     }
     // Guarded like the fall, so runs without turns repeat their old random draws.
@@ -508,6 +543,48 @@ mod tests {
         let height = posed.iter().map(|p| p.y).fold(f32::MIN, f32::max) - lowest_y(&posed);
         assert!((height - 0.3).abs() < 1e-4, "lying down, height {height}");
         assert_eq!(s.rest, rest, "the rest pose (and so the features) stay");
+    }
+
+    #[test]
+    fn the_usual_fall_tips_quadrupeds_left_and_bipeds_back() {
+        // Along Z (a quadruped facing +Z) the top tips towards +X; along X (a biped's
+        // shoulder line) towards −Z. Both bodies are slightly skewed, so the heading's sign
+        // ambiguity is exercised on both sides.
+        for (skew, long_z, want) in [
+            (0.05, true, Vec3::X),
+            (-0.05, true, Vec3::X),
+            (0.05, false, Vec3::NEG_Z),
+            (-0.05, false, Vec3::NEG_Z),
+        ] {
+            let along = |t: f32| {
+                if long_z {
+                    Vec3::new(skew * t, 0.0, t)
+                } else {
+                    Vec3::new(t, 0.0, skew * t)
+                }
+            };
+            let rest = vec![
+                along(-2.0) + Vec3::Y,
+                along(2.0) + Vec3::Y,
+                along(-2.0),
+                along(2.0),
+            ];
+            let mut s = Sample {
+                rest: rest.clone(),
+                parents: vec![None, Some(0), Some(0), Some(1)],
+                mesh: None,
+                names: None,
+                offsets: vec![Vec3::ZERO; 4],
+            };
+            fall_pose(&mut s, usual_fall_sign(&rest) * std::f32::consts::FRAC_PI_2);
+            let posed = s.posed();
+            // The top joints (rest y 1) move along `want`, relative to the bottom ones.
+            let tip = (posed[0] - posed[2]).normalize();
+            assert!(
+                tip.dot(want) > 0.9,
+                "skew {skew} along z {long_z}: tip {tip}"
+            );
+        }
     }
 
     #[test]
