@@ -450,6 +450,17 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
+    /// A skeleton-only sample at rest.
+    fn at_rest(rest: &[Vec3], parents: Vec<Option<usize>>) -> Sample {
+        Sample {
+            rest: rest.to_vec(),
+            offsets: vec![Vec3::ZERO; rest.len()],
+            parents,
+            mesh: None,
+            names: None,
+        }
+    }
+
     fn chain() -> Sample {
         Sample {
             rest: vec![Vec3::ZERO, Vec3::Y, Vec3::new(0.0, 2.0, 0.0), Vec3::X],
@@ -526,13 +537,7 @@ mod tests {
             (heading.abs() - std::f32::consts::FRAC_PI_2).abs() < 1e-4,
             "{heading}"
         );
-        let mut s = Sample {
-            rest: rest.clone(),
-            parents: vec![None, Some(0), Some(0), Some(1)],
-            mesh: None,
-            names: None,
-            offsets: vec![Vec3::ZERO; 4],
-        };
+        let mut s = at_rest(&rest, vec![None, Some(0), Some(0), Some(1)]);
         fall_pose(&mut s, std::f32::consts::FRAC_PI_2);
         let posed = s.posed();
         // Rolled about Z: z is kept, the body's height turns into width, the floor stays.
@@ -569,13 +574,7 @@ mod tests {
                 along(-2.0),
                 along(2.0),
             ];
-            let mut s = Sample {
-                rest: rest.clone(),
-                parents: vec![None, Some(0), Some(0), Some(1)],
-                mesh: None,
-                names: None,
-                offsets: vec![Vec3::ZERO; 4],
-            };
+            let mut s = at_rest(&rest, vec![None, Some(0), Some(0), Some(1)]);
             fall_pose(&mut s, usual_fall_sign(&rest) * std::f32::consts::FRAC_PI_2);
             let posed = s.posed();
             // The top joints (rest y 1) move along `want`, relative to the bottom ones.
@@ -594,13 +593,7 @@ mod tests {
             Vec3::new(0.0, 1.0, 2.0),
             Vec3::new(0.5, 0.0, 0.0),
         ];
-        let mut s = Sample {
-            rest: rest.clone(),
-            parents: vec![None, Some(0), Some(0)],
-            mesh: None,
-            names: None,
-            offsets: vec![Vec3::ZERO; 3],
-        };
+        let mut s = at_rest(&rest, vec![None, Some(0), Some(0)]);
         turn_pose(&mut s, std::f32::consts::FRAC_PI_2);
         let posed = s.posed();
         // A quarter turn about +Y through the root at (0, 1, 0): +Z goes to +X.
