@@ -161,7 +161,7 @@ fn main() -> anyhow::Result<()> {
                 .position(|a| a == "--clip")
                 .and_then(|i| args.get(i + 1))
                 .map_or("death", String::as_str);
-            deaths(&ds.rigs, &clip.to_lowercase());
+            clip_turns(&ds.rigs, &clip.to_lowercase());
         } else {
             library(&ds.rigs)?;
         }
@@ -237,7 +237,7 @@ fn main() -> anyhow::Result<()> {
 
 /// Prints, for every clip whose name contains `clip` (lower case), the rotation axis and angle
 /// of its last frame and of its most-turned frame, and the largest shift of the centroid.
-fn deaths(rigs: &[RigRecord], clip: &str) {
+fn clip_turns(rigs: &[RigRecord], clip: &str) {
     for r in rigs {
         let rest = vec3s(&r.rest);
         let gt = frames(r);
