@@ -13,6 +13,8 @@ fn joint_counts_are_in_their_ranges() {
             (Creature::Snake, 12, 20),
             (Creature::Centipede, 40, 60),
             (Creature::Bird, 18, 30),
+            (Creature::Theropod, 26, 28),
+            (Creature::Sauropod, 27, 31),
         ] {
             let n = procedural::build(kind, seed).rig.joints.len();
             assert!((lo..=hi).contains(&n), "{kind:?} seed {seed}: {n} joints");
@@ -246,4 +248,54 @@ fn repertoire_starts_with_the_cycle_then_moves_the_whole_body() {
         procedural::repertoire(kind, 5)[5].keyframes,
         procedural::repertoire(kind, 6)[5].keyframes
     );
+}
+
+/// The largest turn about +Y, in degrees, of the root-to-chest heading over the attack clip.
+fn attack_turn_degrees(kind: Creature, seed: u64) -> f32 {
+    let takes = procedural::repertoire(kind, seed);
+    let rig = &takes[0].rig;
+    let at = |name: &str| rig.joints.iter().position(|j| j.name == name).unwrap();
+    let root = rig.joints.iter().position(|j| j.parent.is_none()).unwrap();
+    let chest = at("chest");
+    let heading = |f: &[Vec3]| {
+        let d = f[chest] - f[root];
+        d.x.atan2(d.z)
+    };
+    let rest = rig.joint_rest_positions();
+    let attack = &takes[4].rig.clips[0];
+    assert_eq!(attack.name, "attack");
+    attack
+        .frames
+        .iter()
+        .map(|f| (heading(f) - heading(&rest)).abs().to_degrees())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn tailed_creatures_turn_to_strike_and_half_are_forests() {
+    for kind in [Creature::Theropod, Creature::Sauropod] {
+        let mut forests = 0;
+        for seed in 0..8 {
+            let turn = attack_turn_degrees(kind, seed);
+            assert!(turn > 40.0, "{kind:?} seed {seed}: attack turns {turn}°");
+            let rig = procedural::build(kind, seed).rig;
+            let roots = rig.node_parents.iter().filter(|p| p.is_none()).count();
+            if roots > 1 {
+                forests += 1;
+                assert!(
+                    !rig.joints[0].is_node,
+                    "{kind:?} seed {seed}: body unweighted"
+                );
+            }
+        }
+        assert!(
+            (2..=6).contains(&forests),
+            "{kind:?}: {forests} of 8 are forests"
+        );
+    }
+    // The other kinds' attacks rear up without turning.
+    for seed in 0..4 {
+        let turn = attack_turn_degrees(Creature::Quadruped, seed);
+        assert!(turn < 25.0, "quadruped seed {seed}: attack turns {turn}°");
+    }
 }

@@ -15,6 +15,7 @@ use anyhow::Context;
 use clap::Parser;
 use models::data::{BuildOptions, load_or_build};
 use models::net::RootLinks;
+use models::rig::procedural::Creature;
 use models::train::{TrainConfig, Trainer};
 
 /// Command-line options.
@@ -112,6 +113,10 @@ struct Args {
     /// beside the cycle), so training sees whole-body moves on made topologies.
     #[arg(long)]
     repertoire: bool,
+    /// The procedural creature kinds `--procedural` makes, comma-separated (quadruped, biped,
+    /// snake, centipede, bird, theropod, sauropod); by default the first five.
+    #[arg(long, value_delimiter = ',', value_parser = parse_creature)]
+    creatures: Option<Vec<Creature>>,
     /// How the trees of a multi-root rig relate in the attention: `separate` (far apart) or
     /// `siblings` (roots as siblings under one virtual root).
     #[arg(long, default_value = "separate", value_parser = ["separate", "siblings"])]
@@ -149,6 +154,14 @@ struct Args {
     /// [0, 1] (chosen by evaluating the dev run: `vips-eval --sampler ddim --eta E`).
     #[arg(long, default_value_t = 0.0)]
     ddim_eta: f32,
+}
+
+/// One `--creatures` entry: a [`Creature::name`].
+fn parse_creature(name: &str) -> Result<Creature, String> {
+    Creature::from_name(name).ok_or_else(|| {
+        let known: Vec<&str> = Creature::ALL.iter().map(|k| k.name()).collect();
+        format!("unknown creature {name:?}; known: {}", known.join(", "))
+    })
 }
 
 fn main() -> anyhow::Result<()> {
@@ -215,6 +228,10 @@ fn main() -> anyhow::Result<()> {
         &BuildOptions {
             procedural_seeds: args.procedural,
             procedural_repertoire: args.repertoire,
+            procedural_kinds: args
+                .creatures
+                .clone()
+                .unwrap_or_else(|| Creature::CLASSIC.to_vec()),
             ..BuildOptions::default()
         },
         args.rebuild,

@@ -13,6 +13,7 @@ use crate::features::{MESH_DIM, mesh_features};
 use crate::rig::Rig;
 use crate::rig::import::{ImportOptions, import_rig};
 use crate::rig::normalize::{Normalizer, is_static_clip, remove_root_horizontal_motion};
+use crate::rig::procedural::Creature;
 
 /// How to build the dataset.
 #[derive(Clone, Debug)]
@@ -22,13 +23,16 @@ pub struct BuildOptions {
     /// Drop clips that the paper's static-clip filter flags.
     pub filter_static: bool,
     /// Procedural creatures ([`crate::rig::procedural`]) added to the training split: this many
-    /// seeds of every kind, each kind its own family. They widen the topologies training sees
+    /// seeds of every kind in `procedural_kinds`, each kind its own family. They widen the topologies training sees
     /// (many legs, wings) with the project's own data; σ_P stays that of the real rigs.
     pub procedural_seeds: u64,
     /// Give every procedural creature its whole repertoire of clips
     /// ([`crate::rig::procedural::repertoire`]: idle, run, jump, attack, death beside its
     /// cycle) rather than the cycle alone, so training sees whole-body moves on them.
     pub procedural_repertoire: bool,
+    /// Which procedural creature kinds [`BuildOptions::procedural_seeds`] makes
+    /// ([`Creature::CLASSIC`] by default).
+    pub procedural_kinds: Vec<Creature>,
 }
 
 impl Default for BuildOptions {
@@ -38,6 +42,7 @@ impl Default for BuildOptions {
             filter_static: true,
             procedural_seeds: 0,
             procedural_repertoire: false,
+            procedural_kinds: Creature::CLASSIC.to_vec(),
         }
     }
 }
@@ -311,17 +316,18 @@ pub fn build_dataset(
 /// Family prefix of the procedural creatures ([`BuildOptions::procedural_seeds`]).
 pub const PROCEDURAL_FAMILY: &str = "procedural/";
 
-/// Adds `opts.procedural_seeds` seeds of every procedural creature to `rigs` (training split),
-/// each exported to GLB and imported back, so they take the same path as the real files.
+/// Adds `opts.procedural_seeds` seeds of every kind in `opts.procedural_kinds` to `rigs`
+/// (training split), each exported to GLB and imported back, so they take the same path as
+/// the real files.
 fn add_procedural(
     rigs: &mut Vec<RigRecord>,
     opts: &BuildOptions,
     import_opts: &ImportOptions,
     report: &mut BuildReport,
 ) -> Result<(), DataError> {
-    use crate::rig::procedural::{Creature, build, repertoire};
+    use crate::rig::procedural::{build, repertoire};
     for seed in 0..opts.procedural_seeds {
-        for kind in Creature::ALL {
+        for &kind in &opts.procedural_kinds {
             let path = format!("{PROCEDURAL_FAMILY}{}-{seed}.glb", kind.name());
             let fail = |reason: String| DataError::Procedural {
                 name: path.clone(),
@@ -433,6 +439,23 @@ mod tests {
         assert_ne!(ds.rigs[0].rest, ds.rigs[5].rest);
         let again = build_dataset(dir.path(), &[], &opts).unwrap();
         assert_eq!(again.rigs[3].offsets, ds.rigs[3].offsets);
+    }
+
+    #[test]
+    fn procedural_kinds_pick_the_creatures_made() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = BuildOptions {
+            procedural_kinds: vec![Creature::Theropod, Creature::Snake],
+            ..with_procedural(1)
+        };
+        let ds = build_dataset(dir.path(), &[], &opts).unwrap();
+        let families: Vec<&str> = ds.rigs.iter().map(|r| r.family.as_str()).collect();
+        assert_eq!(families, ["procedural/theropod", "procedural/snake"]);
+        // Seed 0's theropod has an unweighted body, so its nodes form a forest: the spine,
+        // the tail and each leg hang from no node.
+        let theropod = &ds.rigs[0];
+        assert_eq!(theropod.parents.len(), theropod.rest.len());
+        assert_eq!(theropod.parents.iter().filter(|p| p.is_none()).count(), 4);
     }
 
     #[test]

@@ -80,6 +80,10 @@ pub fn load_or_build(
     if opts.procedural_repertoire {
         h.update(" repertoire");
     }
+    if opts.procedural_kinds != crate::rig::procedural::Creature::CLASSIC {
+        let names: Vec<&str> = opts.procedural_kinds.iter().map(|k| k.name()).collect();
+        h.update(format!(" kinds={}", names.join(",")));
+    }
     let key = hex::encode(h.finalize());
     if !rebuild && let Some(ds) = store::load(cache_dir, "dataset", &key)? {
         return Ok(ds);

@@ -11,7 +11,15 @@
 //!   rotation and 0.01 scale above the skeleton (like many exporters write);
 //! - snake: a chain with an unweighted helper joint between two weighted ones;
 //! - centipede: 5·segments + 5 joints (50 for 9 segments, the benchmark size);
-//! - bird: wings and a flapping clip.
+//! - bird: wings and a flapping clip;
+//! - theropod: a tailed biped with a level body (a T. rex or a hadrosaur), short arms and a
+//!   long tail;
+//! - sauropod: a tailed quadruped with a long neck and a long tail (an Apatosaurus to a
+//!   Stegosaurus).
+//!
+//! The two tailed kinds draw, half the time, an unweighted body root, so that their weighted
+//! joints form a forest of separate trees (legs, neck, tail), as several exported dinosaur rigs
+//! have; and their attack turns the whole body about the vertical, as such rigs' attacks do.
 //!
 //! Keyframes are local TRS per joint ([`ProceduralRig::keyframes`]); the rig's [`Clip`] holds
 //! their FK world positions.
@@ -53,11 +61,28 @@ pub enum Creature {
     Centipede,
     /// Two wings, two legs, neck and tail; 23 joints.
     Bird,
+    /// Two legs, two short arms, a level spine, neck, head and a 4–6 bone tail; 26–28 joints.
+    Theropod,
+    /// Four legs, a 2–4 bone neck and a 4–6 bone tail; 27–31 joints.
+    Sauropod,
 }
 
 impl Creature {
     /// Every creature, in a fixed order.
-    pub const ALL: [Creature; 5] = [
+    pub const ALL: [Creature; 7] = [
+        Creature::Quadruped,
+        Creature::Biped,
+        Creature::Snake,
+        Creature::Centipede,
+        Creature::Bird,
+        Creature::Theropod,
+        Creature::Sauropod,
+    ];
+
+    /// The creatures that training data was made of until session 12, and still is by
+    /// default ([`crate::data::BuildOptions::procedural_kinds`]), so that older recipes
+    /// rebuild the same dataset.
+    pub const CLASSIC: [Creature; 5] = [
         Creature::Quadruped,
         Creature::Biped,
         Creature::Snake,
@@ -73,13 +98,22 @@ impl Creature {
             Creature::Snake => "snake",
             Creature::Centipede => "centipede",
             Creature::Bird => "bird",
+            Creature::Theropod => "theropod",
+            Creature::Sauropod => "sauropod",
         }
+    }
+
+    /// Whether the creature's attack turns its whole body about the vertical.
+    fn turns_to_strike(self) -> bool {
+        matches!(self, Creature::Theropod | Creature::Sauropod)
     }
 
     /// Name of the creature's animation clip.
     pub fn clip_name(self) -> &'static str {
         match self {
-            Creature::Quadruped | Creature::Biped => "walk",
+            Creature::Quadruped | Creature::Biped | Creature::Theropod | Creature::Sauropod => {
+                "walk"
+            }
             Creature::Snake => "slither",
             Creature::Centipede => "crawl",
             Creature::Bird => "flap",
@@ -146,6 +180,8 @@ fn creature(kind: Creature, rng: &mut ChaCha8Rng) -> Builder<'_> {
             centipede_with(rng, n)
         }
         Creature::Bird => bird(rng),
+        Creature::Theropod => theropod(rng),
+        Creature::Sauropod => sauropod(rng),
     }
 }
 
@@ -195,6 +231,8 @@ fn salt(kind: Creature) -> u64 {
         Creature::Snake => 0x94d0_49bb_1331_11eb,
         Creature::Centipede => 0x2545_f491_4f6c_dd1d,
         Creature::Bird => 0xd6e8_feb8_6659_fd93,
+        Creature::Theropod => 0x6a09_e667_f3bc_c909,
+        Creature::Sauropod => 0xbb67_ae85_84ca_a73b,
     }
 }
 
@@ -330,6 +368,12 @@ impl<'r> Builder<'r> {
         if self.rng.random_bool(0.5) {
             st.roll = -st.roll;
         }
+        if kind.turns_to_strike() && st.yaw != 0.0 {
+            // Only these kinds draw here, so the other kinds' clips stay as they were.
+            st.yaw *= self.vary(0.6, 1.4) * if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        } else {
+            st.yaw = 0.0;
+        }
         if kind == Creature::Snake {
             // Already on the floor: a snake's fall is its body going limp, not a roll.
             st.roll = 0.0;
@@ -435,15 +479,22 @@ impl<'r> Builder<'r> {
                     let target = self.specs[j].pos + offset;
                     let pre = rig.joints[j].pre;
                     local.translation = pre.inverse().transform_point3(target);
-                    if style.roll != 0.0 || style.pitch != 0.0 || style.lift != 0.0 {
+                    if style.roll != 0.0
+                        || style.pitch != 0.0
+                        || style.lift != 0.0
+                        || style.yaw != 0.0
+                    {
                         let root = self.specs[j].pos;
                         let pivot = Vec3::new(root.x, 0.0, root.z);
+                        let mut turn = Quat::from_rotation_z(style.roll * env)
+                            * Quat::from_rotation_x(style.pitch * env);
+                        if style.yaw != 0.0 {
+                            // Kept out of the product when zero, so older clips stay bit-equal.
+                            turn = Quat::from_rotation_y(style.yaw * env) * turn;
+                        }
                         let body =
                             Mat4::from_translation(pivot + Vec3::Y * style.lift * height * env)
-                                * Mat4::from_quat(
-                                    Quat::from_rotation_z(style.roll * env)
-                                        * Quat::from_rotation_x(style.pitch * env),
-                                )
+                                * Mat4::from_quat(turn)
                                 * Mat4::from_translation(-pivot);
                         // The root hangs in `pre`: move its world matrix, then re-express it.
                         *local = Trs::from_matrix(&(pre.inverse() * body * pre * local.matrix()));
@@ -472,6 +523,9 @@ struct Style {
     roll: f32,
     /// Whole-body pitch about +X at full envelope, radians (negative rears the front up).
     pitch: f32,
+    /// Whole-body turn about +Y at full envelope, radians; only the kinds that
+    /// [`Creature::turns_to_strike`] keep it, with a drawn size and side.
+    yaw: f32,
     /// The envelope eases in and holds (a fall) rather than rising and falling back.
     hold: bool,
 }
@@ -485,6 +539,7 @@ impl Style {
         lift: 0.0,
         roll: 0.0,
         pitch: 0.0,
+        yaw: 0.0,
         hold: false,
     };
 }
@@ -525,6 +580,7 @@ const REPERTOIRE: [(&str, Style); 5] = [
             travel: 0.0,
             flex: 0.8,
             pitch: -0.45,
+            yaw: 1.4,
             ..Style::CYCLE
         },
     ),
@@ -1059,5 +1115,259 @@ fn bird(rng: &mut ChaCha8Rng) -> Builder<'_> {
     b.osc(tail1, X, 0.1, 0.0, 2.0, 0.0);
     b.travel = v(0.0, 0.0, 0.5 * s);
     b.bob = (0.05 * s, 2.0);
+    b
+}
+
+/// The root of a tailed creature: its pelvis, weighted or (half the time) an unweighted body
+/// bone, which leaves the weighted joints below it as separate trees.
+fn tailed_root(b: &mut Builder<'_>, pos: Vec3, girth: f32) -> usize {
+    let kind = if b.rng.random_bool(0.5) {
+        Kind::Deform
+    } else {
+        Kind::Helper
+    };
+    b.add("body", None, pos, kind, girth)
+}
+
+/// A chain of bones ([`chain`]): `n` bones along `dir` over `len` in all, bone k of n
+/// dropping a further `droop · k / n` down −Y (so the chain curves down more towards its tip)
+/// and tapering over `radii`; each bone sways about `sway.0` by `sway.1` radians, the phase
+/// lagging down the chain.
+struct ChainSpec<'a> {
+    name: &'a str,
+    n: usize,
+    dir: Vec3,
+    len: f32,
+    droop: f32,
+    radii: [f32; 2],
+    sway: (Vec3, f32),
+}
+
+/// Adds the chain `c` below joint `from`; returns its joints, base first.
+fn chain(b: &mut Builder<'_>, from: usize, c: &ChainSpec<'_>) -> Vec<usize> {
+    let step = c.dir.normalize() * c.len / c.n as f32;
+    let [r0, r1] = c.radii;
+    let mut prev = from;
+    let mut out = Vec::with_capacity(c.n);
+    for i in 0..c.n {
+        let t = (i + 1) as f32 / c.n as f32;
+        let pos = b.pos(prev) + step - Y * c.droop * t;
+        let j = b.bone(
+            &format!("{}{}", c.name, i + 1),
+            prev,
+            pos,
+            r0 + (r1 - r0) * t,
+        );
+        b.osc(j, c.sway.0, c.sway.1, -0.12 * i as f32, 1.0, 0.0);
+        out.push(j);
+        prev = j;
+    }
+    out
+}
+
+fn theropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
+    let mut b = Builder::new(rng);
+    let h = b.vary(0.8, 1.1);
+    let body = b.vary(0.5, 0.8);
+    let tail_len = b.vary(0.9, 1.6);
+    let neck_len = b.vary(0.25, 0.55);
+    let girth = b.vary(0.14, 0.2);
+    let arm = b.vary(0.12, 0.35);
+    let hip_w = b.vary(0.1, 0.15);
+    let tail_n = b.rng.random_range(4..=6usize);
+    let root = tailed_root(&mut b, v(0.0, h, 0.0), girth);
+    let spine = b.bone("spine", root, v(0.0, h + 0.04, 0.5 * body), girth);
+    let chest = b.bone("chest", spine, v(0.0, h + 0.08, body), girth * 1.05);
+    b.osc(spine, Y, 0.05, 0.0, 1.0, 0.0);
+    let neck = chain(
+        &mut b,
+        chest,
+        &ChainSpec {
+            name: "neck",
+            n: 2,
+            dir: v(0.0, 0.8, 0.6),
+            len: neck_len,
+            droop: 0.0,
+            radii: [girth * 0.6, girth * 0.5],
+            sway: (X, 0.08),
+        },
+    );
+    let head = b.bone(
+        "head",
+        neck[1],
+        b.pos(neck[1]) + v(0.0, 0.03, 0.1),
+        girth * 0.7,
+    );
+    let _snout = b.bone(
+        "snout",
+        head,
+        b.pos(head) + v(0.0, -0.03, 0.3),
+        girth * 0.45,
+    );
+    let _jaw = b.bone("jaw", head, b.pos(head) + v(0.0, -0.12, 0.22), girth * 0.3);
+    b.osc(head, X, 0.1, 0.25, 2.0, 0.0);
+    chain(
+        &mut b,
+        root,
+        &ChainSpec {
+            name: "tail",
+            n: tail_n,
+            dir: v(0.0, 0.0, -1.0),
+            len: tail_len,
+            droop: 0.15,
+            radii: [girth * 0.7, 0.03],
+            sway: (Y, 0.18),
+        },
+    );
+    for (side, phase) in [(1.0f32, 0.0f32), (-1.0, 0.5)] {
+        let lr = if side > 0.0 { "L" } else { "R" };
+        let upper = b.bone(
+            &format!("arm_upper_{lr}"),
+            chest,
+            b.pos(chest) + v(side * 0.1, -0.08, 0.05),
+            girth * 0.25,
+        );
+        let fore = b.bone(
+            &format!("arm_fore_{lr}"),
+            upper,
+            b.pos(upper) + v(side * 0.03, -0.6, 0.4) * arm,
+            girth * 0.2,
+        );
+        let _hand = b.bone(
+            &format!("hand_{lr}"),
+            fore,
+            b.pos(fore) + v(0.0, -0.2, 0.5) * arm,
+            girth * 0.15,
+        );
+        b.osc(upper, X, 0.12, phase, 1.0, 0.0);
+        let thigh = b.bone(
+            &format!("thigh_{lr}"),
+            root,
+            v(side * hip_w, h - 0.05, 0.02),
+            girth * 0.6,
+        );
+        let shin = b.bone(
+            &format!("shin_{lr}"),
+            thigh,
+            v(side * hip_w, 0.5 * h, 0.15 * h),
+            girth * 0.35,
+        );
+        let ankle = b.bone(
+            &format!("ankle_{lr}"),
+            shin,
+            v(side * hip_w, 0.12 * h, -0.05 * h),
+            girth * 0.25,
+        );
+        let _toe = b.bone(
+            &format!("toe_{lr}"),
+            ankle,
+            v(side * hip_w, 0.02, 0.12 * h),
+            girth * 0.2,
+        );
+        b.osc(thigh, X, 0.45, phase, 1.0, 0.0);
+        b.osc(shin, X, 0.35, phase + 0.2, 1.0, -0.2);
+        b.osc(ankle, X, 0.3, phase + 0.4, 1.0, 0.0);
+    }
+    b.travel = v(0.0, 0.0, 1.5 * h);
+    b.bob = (0.03, 2.0);
+    b
+}
+
+fn sauropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
+    let mut b = Builder::new(rng);
+    let body = b.vary(0.9, 1.5);
+    let leg = b.vary(0.45, 0.85);
+    let neck_len = b.vary(0.3, 1.4);
+    let neck_rise = b.vary(0.1, 1.0);
+    let tail_len = b.vary(0.8, 1.8);
+    let girth = b.vary(0.16, 0.26);
+    let width = b.vary(0.14, 0.24);
+    // The shoulders sit lower than the hips on a Stegosaurus, level on a sauropod.
+    let front_drop = b.vary(0.0, 0.2) * leg;
+    let neck_n = b.rng.random_range(2..=4usize);
+    let tail_n = b.rng.random_range(4..=6usize);
+    let h = leg + 0.05;
+    let root = tailed_root(&mut b, v(0.0, h, -body / 2.0), girth);
+    let spine = b.bone("spine", root, v(0.0, h + 0.05, 0.0), girth * 1.1);
+    let chest = b.bone("chest", spine, v(0.0, h - front_drop, body / 2.0), girth);
+    b.osc(spine, Y, 0.04, 0.0, 1.0, 0.0);
+    let neck = chain(
+        &mut b,
+        chest,
+        &ChainSpec {
+            name: "neck",
+            n: neck_n,
+            dir: v(0.0, neck_rise, 1.0),
+            len: neck_len,
+            droop: 0.0,
+            radii: [girth * 0.55, girth * 0.35],
+            sway: (Y, 0.08),
+        },
+    );
+    let top = neck[neck.len() - 1];
+    let head = b.bone("head", top, b.pos(top) + v(0.0, 0.0, 0.12), girth * 0.45);
+    let _snout = b.bone(
+        "snout",
+        head,
+        b.pos(head) + v(0.0, -0.03, 0.18),
+        girth * 0.3,
+    );
+    b.osc(head, X, 0.12, 0.25, 2.0, 0.0);
+    chain(
+        &mut b,
+        root,
+        &ChainSpec {
+            name: "tail",
+            n: tail_n,
+            dir: v(0.0, 0.0, -1.0),
+            len: tail_len,
+            droop: 0.25,
+            radii: [girth * 0.7, 0.03],
+            sway: (Y, 0.2),
+        },
+    );
+    for (front, side, phase) in [
+        (true, 1.0f32, 0.0f32),
+        (true, -1.0, 0.5),
+        (false, 1.0, 0.5),
+        (false, -1.0, 0.0),
+    ] {
+        let (parent, tag) = if front {
+            (chest, "front")
+        } else {
+            (root, "back")
+        };
+        let lr = if side > 0.0 { "L" } else { "R" };
+        let top = b.pos(parent);
+        let upper = b.bone(
+            &format!("{tag}_upper_{lr}"),
+            parent,
+            v(side * width, top.y - 0.05, top.z),
+            girth * 0.45,
+        );
+        let lower = b.bone(
+            &format!("{tag}_lower_{lr}"),
+            upper,
+            v(side * width, 0.5 * top.y, top.z + 0.02),
+            girth * 0.35,
+        );
+        let foot = b.bone(
+            &format!("{tag}_foot_{lr}"),
+            lower,
+            v(side * width, 0.06, top.z),
+            girth * 0.3,
+        );
+        let _toe = b.bone(
+            &format!("{tag}_toe_{lr}"),
+            foot,
+            v(side * width, 0.01, top.z + 0.08),
+            girth * 0.25,
+        );
+        b.osc(upper, X, 0.3, phase, 1.0, 0.0);
+        b.osc(lower, X, 0.2, phase + 0.25, 1.0, 0.05);
+        b.osc(foot, X, 0.15, phase + 0.5, 1.0, 0.0);
+    }
+    b.travel = v(0.0, 0.0, 1.2 * body);
+    b.bob = (0.015, 2.0);
     b
 }
