@@ -756,6 +756,58 @@ fn v(x: f32, y: f32, z: f32) -> Vec3 {
     Vec3::new(x, y, z)
 }
 
+/// A four-legged walk: (front, side (+1 left), phase in cycles); diagonal legs step together.
+const FOUR_LEGS: [(bool, f32, f32); 4] = [
+    (true, 1.0, 0.0),
+    (true, -1.0, 0.5),
+    (false, 1.0, 0.5),
+    (false, -1.0, 0.0),
+];
+
+/// Where a leg of [`FOUR_LEGS`] hangs (the chest or the hips) and its name parts (tag, side).
+fn leg_slot(
+    front: bool,
+    side: f32,
+    chest: usize,
+    hips: usize,
+) -> (usize, (&'static str, &'static str)) {
+    let lr = if side > 0.0 { "L" } else { "R" };
+    if front {
+        (chest, ("front", lr))
+    } else {
+        (hips, ("back", lr))
+    }
+}
+
+/// Adds a limb below `parent`: one bone per `(part, position, radius)`, named
+/// `{tag}_{part}_{side}`, each the child of the one before. Returns the joints, base first.
+fn limb<const N: usize>(
+    b: &mut Builder<'_>,
+    parent: usize,
+    (tag, lr): (&str, &str),
+    parts: [(&str, Vec3, f32); N],
+) -> [usize; N] {
+    let mut prev = parent;
+    parts.map(|(part, pos, r)| {
+        prev = b.bone(&format!("{tag}_{part}_{lr}"), prev, pos, r);
+        prev
+    })
+}
+
+/// A walking leg's swing about +X: hip, knee and ankle by `amp`, each a quarter cycle after
+/// the one above, the knee held bent by `bend`.
+fn step_leg(
+    b: &mut Builder<'_>,
+    [hip, knee, ankle]: [usize; 3],
+    amp: [f32; 3],
+    bend: f32,
+    phase: f32,
+) {
+    b.osc(hip, X, amp[0], phase, 1.0, 0.0);
+    b.osc(knee, X, amp[1], phase + 0.25, 1.0, bend);
+    b.osc(ankle, X, amp[2], phase + 0.5, 1.0, 0.0);
+}
+
 fn quadruped(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let body = b.vary(0.9, 1.3);
@@ -811,22 +863,12 @@ fn quadruped(rng: &mut ChaCha8Rng) -> Builder<'_> {
     b.osc(head, X, 0.1, 0.25, 2.0, 0.0);
 
     let mut ik_target = Vec3::ZERO;
-    for (front, side, phase) in [
-        (true, 1.0, 0.0),
-        (true, -1.0, 0.5),
-        (false, 1.0, 0.5),
-        (false, -1.0, 0.0),
-    ] {
-        let (parent, tag) = if front {
-            (chest, "front")
-        } else {
-            (hips, "back")
-        };
-        let lr = if side > 0.0 { "L" } else { "R" };
+    for (front, side, phase) in FOUR_LEGS {
+        let (parent, slot) = leg_slot(front, side, chest, hips);
         let z = b.pos(parent).z;
         let upper_pos = v(side * width, h - 0.05, z);
         let upper = b.add(
-            &format!("{tag}_upper_{lr}"),
+            &format!("{}_upper_{}", slot.0, slot.1),
             Some(parent),
             upper_pos,
             Kind::Deform,
@@ -840,27 +882,17 @@ fn quadruped(rng: &mut ChaCha8Rng) -> Builder<'_> {
             );
         }
         let knee_z = if front { z + 0.03 } else { z - 0.05 };
-        let lower = b.bone(
-            &format!("{tag}_lower_{lr}"),
+        let [lower, foot, _toe] = limb(
+            &mut b,
             upper,
-            v(side * width, h * 0.5, knee_z),
-            0.045,
+            slot,
+            [
+                ("lower", v(side * width, h * 0.5, knee_z), 0.045),
+                ("foot", v(side * width, 0.08, z - 0.02), 0.04),
+                ("toe", v(side * width, 0.02, z + 0.1), 0.03),
+            ],
         );
-        let foot = b.bone(
-            &format!("{tag}_foot_{lr}"),
-            lower,
-            v(side * width, 0.08, z - 0.02),
-            0.04,
-        );
-        let _toe = b.bone(
-            &format!("{tag}_toe_{lr}"),
-            foot,
-            v(side * width, 0.02, z + 0.1),
-            0.03,
-        );
-        b.osc(upper, X, 0.4, phase, 1.0, 0.0);
-        b.osc(lower, X, 0.3, phase + 0.25, 1.0, 0.1);
-        b.osc(foot, X, 0.25, phase + 0.5, 1.0, 0.0);
+        step_leg(&mut b, [upper, lower, foot], [0.4, 0.3, 0.25], 0.1, phase);
         if front && side > 0.0 {
             ik_target = b.pos(foot);
         }
@@ -1165,6 +1197,30 @@ fn chain(b: &mut Builder<'_>, from: usize, c: &ChainSpec<'_>) -> Vec<usize> {
     out
 }
 
+/// A tail of `n` bones straight back from `root` over `len`, drooping by `droop` (see
+/// [`ChainSpec`]), tapering from 0.7 `girth` to 3 cm and swaying sideways by `sway` radians.
+fn tail(
+    b: &mut Builder<'_>,
+    root: usize,
+    (n, len, droop): (usize, f32, f32),
+    girth: f32,
+    sway: f32,
+) {
+    chain(
+        b,
+        root,
+        &ChainSpec {
+            name: "tail",
+            n,
+            dir: -Z,
+            len,
+            droop,
+            radii: [girth * 0.7, 0.03],
+            sway: (Y, sway),
+        },
+    );
+}
+
 fn theropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
     let mut b = Builder::new(rng);
     let h = b.vary(0.8, 1.1);
@@ -1206,19 +1262,7 @@ fn theropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
     );
     let _jaw = b.bone("jaw", head, b.pos(head) + v(0.0, -0.12, 0.22), girth * 0.3);
     b.osc(head, X, 0.1, 0.25, 2.0, 0.0);
-    chain(
-        &mut b,
-        root,
-        &ChainSpec {
-            name: "tail",
-            n: tail_n,
-            dir: v(0.0, 0.0, -1.0),
-            len: tail_len,
-            droop: 0.15,
-            radii: [girth * 0.7, 0.03],
-            sway: (Y, 0.18),
-        },
-    );
+    tail(&mut b, root, (tail_n, tail_len, 0.15), girth, 0.18);
     for (side, phase) in [(1.0f32, 0.0f32), (-1.0, 0.5)] {
         let lr = if side > 0.0 { "L" } else { "R" };
         let upper = b.bone(
@@ -1313,59 +1357,26 @@ fn sauropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
         girth * 0.3,
     );
     b.osc(head, X, 0.12, 0.25, 2.0, 0.0);
-    chain(
-        &mut b,
-        root,
-        &ChainSpec {
-            name: "tail",
-            n: tail_n,
-            dir: v(0.0, 0.0, -1.0),
-            len: tail_len,
-            droop: 0.25,
-            radii: [girth * 0.7, 0.03],
-            sway: (Y, 0.2),
-        },
-    );
-    for (front, side, phase) in [
-        (true, 1.0f32, 0.0f32),
-        (true, -1.0, 0.5),
-        (false, 1.0, 0.5),
-        (false, -1.0, 0.0),
-    ] {
-        let (parent, tag) = if front {
-            (chest, "front")
-        } else {
-            (root, "back")
-        };
-        let lr = if side > 0.0 { "L" } else { "R" };
+    tail(&mut b, root, (tail_n, tail_len, 0.25), girth, 0.2);
+    for (front, side, phase) in FOUR_LEGS {
+        let (parent, slot) = leg_slot(front, side, chest, root);
         let top = b.pos(parent);
-        let upper = b.bone(
-            &format!("{tag}_upper_{lr}"),
+        let [upper, lower, foot, _toe] = limb(
+            &mut b,
             parent,
-            v(side * width, top.y - 0.05, top.z),
-            girth * 0.45,
+            slot,
+            [
+                ("upper", v(side * width, top.y - 0.05, top.z), girth * 0.45),
+                (
+                    "lower",
+                    v(side * width, 0.5 * top.y, top.z + 0.02),
+                    girth * 0.35,
+                ),
+                ("foot", v(side * width, 0.06, top.z), girth * 0.3),
+                ("toe", v(side * width, 0.01, top.z + 0.08), girth * 0.25),
+            ],
         );
-        let lower = b.bone(
-            &format!("{tag}_lower_{lr}"),
-            upper,
-            v(side * width, 0.5 * top.y, top.z + 0.02),
-            girth * 0.35,
-        );
-        let foot = b.bone(
-            &format!("{tag}_foot_{lr}"),
-            lower,
-            v(side * width, 0.06, top.z),
-            girth * 0.3,
-        );
-        let _toe = b.bone(
-            &format!("{tag}_toe_{lr}"),
-            foot,
-            v(side * width, 0.01, top.z + 0.08),
-            girth * 0.25,
-        );
-        b.osc(upper, X, 0.3, phase, 1.0, 0.0);
-        b.osc(lower, X, 0.2, phase + 0.25, 1.0, 0.05);
-        b.osc(foot, X, 0.15, phase + 0.5, 1.0, 0.0);
+        step_leg(&mut b, [upper, lower, foot], [0.3, 0.2, 0.15], 0.05, phase);
     }
     b.travel = v(0.0, 0.0, 1.2 * body);
     b.bob = (0.015, 2.0);
