@@ -299,3 +299,18 @@ fn tailed_creatures_turn_to_strike_and_half_are_forests() {
         assert!(turn < 25.0, "quadruped seed {seed}: attack turns {turn}°");
     }
 }
+
+#[test]
+fn every_creature_stands_on_or_above_the_floor_at_rest() {
+    for kind in Creature::ALL {
+        for seed in 0..8 {
+            let rig = procedural::build(kind, seed).rig;
+            let low = rig
+                .joint_rest_positions()
+                .iter()
+                .map(|p| p.y)
+                .fold(f32::MAX, f32::min);
+            assert!(low >= 0.0, "{kind:?} seed {seed}: a joint at y {low}");
+        }
+    }
+}

@@ -1357,7 +1357,9 @@ fn sauropod(rng: &mut ChaCha8Rng) -> Builder<'_> {
         girth * 0.3,
     );
     b.osc(head, X, 0.12, 0.25, 2.0, 0.0);
-    tail(&mut b, root, (tail_n, tail_len, 0.25), girth, 0.2);
+    // The tail's tip droops to half the hip height, never through the floor.
+    let droop = h / (tail_n + 1) as f32;
+    tail(&mut b, root, (tail_n, tail_len, droop), girth, 0.2);
     for (front, side, phase) in FOUR_LEGS {
         let (parent, slot) = leg_slot(front, side, chest, root);
         let top = b.pos(parent);
