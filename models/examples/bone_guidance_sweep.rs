@@ -16,7 +16,7 @@ mod common;
 use anyhow::Context;
 
 use models::data::split::Split;
-use models::diffusion::{self, BoneTerm, Guidance, Sampler};
+use models::diffusion::{self, BoneTerm, GradientPath, Guidance, Sampler};
 use models::eval;
 use std::sync::Arc;
 
@@ -96,6 +96,7 @@ fn main() -> anyhow::Result<()> {
                     max_ratio: mr,
                     impute: false,
                     last_moves: Some(lt),
+                    gradient: GradientPath::Network,
                 };
                 diffusion::guided(model, &prep, count, sampler, g, seed, None)?
             };

@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::data::builder::NormalisedRig;
-use crate::diffusion::{self, Guidance, Job, JobKind, JobSpec, Sampler, step_jobs};
+use crate::diffusion::{self, GradientPath, Guidance, Job, JobKind, JobSpec, Sampler, step_jobs};
 use crate::features::{NAME_DIM, model_features, name_features};
 use crate::net::{Denoiser, ModelMeta, PreparedRig, RigCondition, weights};
 use crate::rig::Rig;
@@ -695,6 +695,7 @@ impl PoseSpace {
                     max_ratio: EDIT_MAX_RATIO,
                     impute: true,
                     last_moves: None,
+                    gradient: GradientPath::Network,
                 };
                 let finish = Finish::Edited { handles };
                 let cached = match start {

@@ -7,7 +7,8 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use models::diffusion::{
-    self, BoneTerm, Guidance, Handle, Job, JobKind, JobSpec, Move, Sampler, Schedule, step_jobs,
+    self, BoneTerm, GradientPath, Guidance, Handle, Job, JobKind, JobSpec, Move, Sampler, Schedule,
+    step_jobs,
 };
 use models::net::{Denoiser, PreparedRig, weights};
 use net_common::{max_abs_diff, random_rig, rms, small_config};
@@ -256,6 +257,7 @@ fn handles() -> Guidance {
         max_ratio: 2.0,
         impute: false,
         last_moves: None,
+        gradient: GradientPath::Network,
     }
 }
 
@@ -320,6 +322,7 @@ fn bone_length_guidance_keeps_the_rest_bones() {
     let pairs = &g.bones.as_ref().unwrap().pairs;
     assert_eq!(pairs.len(), r.parents().iter().flatten().count());
     assert_eq!(g.last_moves, Some(diffusion::BONE_GUIDANCE_MOVES));
+    assert_eq!(g.gradient, GradientPath::Input);
     assert!(g.handles.is_empty());
     // Off, and out of range.
     assert!(
@@ -331,6 +334,48 @@ fn bone_length_guidance_keeps_the_rest_bones() {
         let e = Guidance::bone_lengths(r.rest(), r.parents(), sigma_p, bad).unwrap_err();
         assert!(e.to_string().contains("bone_guidance"), "{e}");
     }
+}
+
+#[test]
+fn the_input_path_projects_bones_and_refuses_handles() {
+    let m = model(8);
+    let r = rig(&m, 10, 9);
+    let sigma_p = 0.5;
+    let g = Guidance::bone_lengths(r.rest(), r.parents(), sigma_p, 1.0)
+        .unwrap()
+        .unwrap();
+    let bones = g.bones.as_ref().unwrap();
+    // The rest pose keeps its bones: nothing to move.
+    let still = bones.projection(&[0.0; 30], r.rest(), 1.0);
+    assert!(still.iter().all(|v| v.abs() < 1e-6), "{still:?}");
+    // A stretched pose comes most of the way back; strength 0 leaves it.
+    let x: Vec<f32> = (0..30)
+        .map(|i| 0.05 * ((i * 7 % 11) as f32 - 5.0))
+        .collect();
+    let moved: Vec<f32> = x
+        .iter()
+        .zip(bones.projection(&x, r.rest(), 1.0))
+        .map(|(a, d)| a + d)
+        .collect();
+    let (before, after) = (g.energy(&x, r.rest()), g.energy(&moved, r.rest()));
+    assert!(after < 0.1 * before, "energy {before} → {after}");
+    let none = bones.projection(&x, r.rest(), 0.0);
+    assert!(none.iter().all(|v| *v == 0.0));
+    // The sampled poses change, reproducibly, and only in the guided moves.
+    let sampler = Sampler::Ddim {
+        steps: 10,
+        eta: 0.0,
+    };
+    let free = diffusion::sample(&m, &r, 3, sampler, 4).unwrap();
+    let a = diffusion::guided(&m, &r, 3, sampler, g.clone(), 4, None).unwrap();
+    let b = diffusion::guided(&m, &r, 3, sampler, g.clone(), 4, None).unwrap();
+    assert_eq!(a, b);
+    assert!(max_abs_diff(&a, &free) > 1e-5);
+    // Handles need the network's gradient.
+    let mut with_handles = handles();
+    with_handles.gradient = GradientPath::Input;
+    let e = diffusion::guided(&m, &r, 1, sampler, with_handles, 4, None).unwrap_err();
+    assert!(e.to_string().contains("guidance.gradient"), "{e}");
 }
 
 #[test]

@@ -19,7 +19,7 @@ use candle_core::{DType, Device, Tensor};
 use clap::Parser;
 use glam::Vec3;
 use models::data::builder::NormalisedRig;
-use models::diffusion::{self, DEFAULT_BONE_GUIDANCE, Guidance, Sampler};
+use models::diffusion::{self, DEFAULT_BONE_GUIDANCE, GradientPath, Guidance, Sampler};
 use models::features::node_features;
 use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition, weights};
 use models::rig::{Rig, procedural};
@@ -336,9 +336,14 @@ fn main() -> Result<()> {
     // The shipped sampling: the same plan with the default bone-length guidance.
     let bones = Guidance::bone_lengths(rig.rest(), rig.parents(), sigma_p, DEFAULT_BONE_GUIDANCE)?
         .context("the bench rig has no bones")?;
-    let run_guided = |rows: usize, sampler: Sampler| -> Result<Stats> {
+    // The same guidance with its gradient through the network, the default until session 12.
+    let bones_net = Guidance {
+        gradient: GradientPath::Network,
+        ..bones.clone()
+    };
+    let run_guided = |rows: usize, sampler: Sampler, g: &Guidance| -> Result<Stats> {
         time(args.repeats, || {
-            let out = diffusion::guided(&model, &rig, rows, sampler, bones.clone(), 1, None)?;
+            let out = diffusion::guided(&model, &rig, rows, sampler, g.clone(), 1, None)?;
             std::hint::black_box(out);
             Ok(())
         })
@@ -372,17 +377,17 @@ fn main() -> Result<()> {
     println!("{}", row("10 poses DDPM-100".into(), 10, 100, &ddpm));
     let ddim = run(10, ddim25)?;
     println!("{}", row("10 poses DDIM-25".into(), 10, 25, &ddim));
-    // FLOP columns count the plain forwards only; the guided moves' backward is extra work.
-    let ddpm_g = run_guided(10, Sampler::Ddpm)?;
-    println!(
-        "{}",
-        row("10 poses DDPM-100, bone guidance".into(), 10, 100, &ddpm_g)
-    );
-    let ddim_g = run_guided(10, ddim25)?;
-    println!(
-        "{}",
-        row("10 poses DDIM-25, bone guidance".into(), 10, 25, &ddim_g)
-    );
+    // FLOP columns count the plain forwards only; a network-path guided move's differentiable
+    // forward and backward are extra work.
+    for (sampler, name, steps) in [(Sampler::Ddpm, "DDPM-100", 100), (ddim25, "DDIM-25", 25)] {
+        for (g, how) in [
+            (&bones, "bone guidance (default)"),
+            (&bones_net, "bone guidance through the network"),
+        ] {
+            let s = run_guided(10, sampler, g)?;
+            println!("{}", row(format!("10 poses {name}, {how}"), 10, steps, &s));
+        }
+    }
     if !args.latency_only {
         println!();
         println!("| batch, DDIM-25 {header}");

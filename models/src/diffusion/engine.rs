@@ -6,10 +6,11 @@
 //! remove jobs between calls; a job's result does not depend on its batch companions
 //! beyond float rounding in differently shaped matrix products.
 //!
-//! Guided jobs need the gradient of the energy through the network at the current state;
-//! [`step_jobs`] runs that in its own differentiable forward over all guided rows (rows are
-//! independent, so the gradient of the summed energy gives every row its own gradient), then
-//! lets the guided rows join the shared forward with their guided inputs P̂ᵗ.
+//! Guided jobs need the gradient of the energy at the current state. Through the network
+//! ([`GradientPath::Network`]), [`step_jobs`] runs its own differentiable forward over all
+//! such rows (rows are independent, so the gradient of the summed energy gives every row its
+//! own gradient); at the input ([`GradientPath::Input`]) it needs no forward. Then the guided
+//! rows join the shared forward with their guided inputs P̂ᵗ.
 //!
 //! Reproducibility: noise comes from one ChaCha8 stream per row (seed, stream = row index),
 //! never from the device RNG, so the same seed, rig and plan give bit-identical results
@@ -23,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::DiffusionError;
-use super::guidance::{Guidance, GuidedRow, batch_energy};
+use super::guidance::{GradientPath, Guidance, GuidedRow, batch_energy};
 use super::schedule::Schedule;
 use super::step::{Coeffs, Move, ddim_moves, ddpm_moves, invert_moves};
 use crate::net::{Denoiser, Ops, PreparedRig};
@@ -102,6 +103,9 @@ pub struct Job {
     cursor: usize,
     rngs: Vec<ChaCha8Rng>,
     guidance: Option<Guidance>,
+    /// The network's x̂0 of the last move, kept only for [`GradientPath::Input`] guidance,
+    /// whose clip measures the unguided update with it.
+    last_x0: Option<Vec<f32>>,
 }
 
 impl Job {
@@ -178,6 +182,7 @@ impl Job {
             cursor: 0,
             rngs,
             guidance,
+            last_x0: None,
         })
     }
 
@@ -232,6 +237,19 @@ impl Job {
         }
     }
 
+    /// The guidance of a job in the guided batch (an error names the broken plan otherwise).
+    fn guided_spec(&self) -> Result<&Guidance, DiffusionError> {
+        self.guidance
+            .as_ref()
+            .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))
+    }
+
+    /// The current move, for a job that is not done.
+    fn current_move(&self) -> Result<(Move, Coeffs), DiffusionError> {
+        self.current()
+            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))
+    }
+
     fn current(&self) -> Option<(Move, Coeffs)> {
         Some((
             *self.moves.get(self.cursor)?,
@@ -266,7 +284,7 @@ pub fn step_jobs(
     let guided_inputs = if guided.is_empty() {
         Vec::new()
     } else {
-        guide(model, jobs, &guided)?
+        guide(model, schedule, jobs, &guided)?
     };
 
     // The shared forward: guided rows use their guided input P̂ᵗ.
@@ -285,9 +303,7 @@ pub fn step_jobs(
     for &i in &active {
         let job = &mut *jobs[i];
         let n = job.rig.len();
-        let (_, c) = job
-            .current()
-            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
+        let (_, c) = job.current_move()?;
         for r in 0..job.rows {
             let mut imputed;
             let mut pred = &x0[(row0 + r) * jmax * 3..][..n * 3];
@@ -306,6 +322,17 @@ pub fn step_jobs(
                 }
                 *xv = v;
             }
+        }
+        if job
+            .guidance
+            .as_ref()
+            .is_some_and(|g| g.gradient == GradientPath::Input)
+        {
+            let mut kept = Vec::with_capacity(job.rows * n * 3);
+            for r in 0..job.rows {
+                kept.extend_from_slice(&x0[(row0 + r) * jmax * 3..][..n * 3]);
+            }
+            job.last_x0 = Some(kept);
         }
         row0 += job.rows;
         job.cursor += 1;
@@ -360,9 +387,7 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
     let mut row = 0;
     for (job, input) in jobs.iter().zip(inputs) {
         let n = job.rig.len();
-        let (m, _) = job
-            .current()
-            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
+        let (m, _) = job.current_move()?;
         for r in 0..job.rows {
             x[row * jmax * 3..][..n * 3].copy_from_slice(&input[r * n * 3..(r + 1) * n * 3]);
             t.push(m.model_t() as f32);
@@ -424,21 +449,19 @@ fn energy_gradient(
     Ok((x0.detach().flatten_all()?.to_vec1()?, grad))
 }
 
-/// The guided inputs P̂ᵗ of the jobs `guided` (indices into `jobs`), one vector each.
-fn guide(
-    model: &Denoiser,
-    jobs: &[&mut Job],
-    guided: &[usize],
-) -> Result<Vec<Vec<f32>>, DiffusionError> {
-    let gjobs: Vec<&Job> = guided.iter().map(|&i| &*jobs[i]).collect();
+/// Per guided job, `rows × n × 3` each: the x̂0 that the clip measures the unguided update
+/// with, and the guidance displacement before the clip (−s·∇E through the network, or the
+/// input's bone projection).
+type Estimate = (Vec<f32>, Vec<f32>);
+
+/// [`Estimate`]s through the network for `gjobs`: one differentiable forward and backward
+/// over all their rows, in slices.
+fn network_estimates(model: &Denoiser, gjobs: &[&Job]) -> Result<Vec<Estimate>, DiffusionError> {
     let inputs: Vec<&[f32]> = gjobs.iter().map(|j| j.x.as_slice()).collect();
-    let (x, t, rows, jmax) = assemble(&gjobs, &inputs)?;
+    let (x, t, rows, jmax) = assemble(gjobs, &inputs)?;
     let mut grow = Vec::with_capacity(rows.len());
-    for job in &gjobs {
-        let guidance = job
-            .guidance
-            .as_ref()
-            .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))?;
+    for job in gjobs {
+        let guidance = job.guided_spec()?;
         for _ in 0..job.rows {
             grow.push(GuidedRow {
                 guidance,
@@ -457,42 +480,114 @@ fn guide(
         x0.extend(x0s);
         grad.extend(grads);
     }
-
+    // From the padded [B, Jmax, 3] layout back to each job's own rows × n × 3.
     let mut out = Vec::with_capacity(gjobs.len());
     let mut row0 = 0;
-    for job in &gjobs {
+    for job in gjobs {
         let n = job.rig.len();
-        let (_, c) = job
-            .current()
-            .ok_or_else(|| DiffusionError::Plan("job has no move".into()))?;
-        let g = job
-            .guidance
-            .as_ref()
-            .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))?;
-        let mut xhat = job.x.clone();
+        let scale = job.guidance.as_ref().map_or(0.0, |g| g.scale);
+        let (mut jx, mut jg) = (Vec::with_capacity(job.rows * n * 3), Vec::new());
         for r in 0..job.rows {
             let base = (row0 + r) * jmax * 3;
-            let xs = &job.x[r * n * 3..(r + 1) * n * 3];
-            let (pred, gr) = (&x0[base..base + n * 3], &grad[base..base + n * 3]);
+            jx.extend_from_slice(&x0[base..base + n * 3]);
+            jg.extend(grad[base..base + n * 3].iter().map(|g| -scale * g));
+        }
+        row0 += job.rows;
+        out.push((jx, jg));
+    }
+    Ok(out)
+}
+
+/// The [`Estimate`] at the input for `job` ([`GradientPath::Input`]): the last move's x̂0,
+/// and the bone projection of the pose x / √ᾱₜ scaled back by √ᾱₜ. `None` before the job's
+/// first move, when there is no x̂0 yet.
+fn input_estimate(schedule: &Schedule, job: &Job) -> Result<Option<Estimate>, DiffusionError> {
+    let Some(last_x0) = &job.last_x0 else {
+        return Ok(None);
+    };
+    let (mv, _) = job.current_move()?;
+    let guidance = job.guided_spec()?;
+    let scale = schedule.alpha_bar(Some(mv.model_t()))?.sqrt() as f32;
+    let n = job.rig.len();
+    let mut disp = vec![0f32; job.x.len()];
+    if let Some(bones) = &guidance.bones {
+        for r in 0..job.rows {
+            let span = r * n * 3..(r + 1) * n * 3;
+            let at: Vec<f32> = job.x[span.clone()].iter().map(|v| v / scale).collect();
+            let d = bones.projection(&at, job.rig.rest(), guidance.scale);
+            for (o, v) in disp[span].iter_mut().zip(d) {
+                *o = v * scale;
+            }
+        }
+    }
+    Ok(Some((last_x0.clone(), disp)))
+}
+
+/// The guided inputs P̂ᵗ of the jobs `guided` (indices into `jobs`), one vector each.
+fn guide(
+    model: &Denoiser,
+    schedule: &Schedule,
+    jobs: &[&mut Job],
+    guided: &[usize],
+) -> Result<Vec<Vec<f32>>, DiffusionError> {
+    let gjobs: Vec<&Job> = guided.iter().map(|&i| &*jobs[i]).collect();
+    let mut estimates: Vec<Option<Estimate>> = Vec::with_capacity(gjobs.len());
+    for job in &gjobs {
+        let input = job
+            .guidance
+            .as_ref()
+            .is_some_and(|g| g.gradient == GradientPath::Input);
+        estimates.push(if input {
+            input_estimate(schedule, job)?
+        } else {
+            None
+        });
+    }
+    // The rest (and input-path jobs on their first move) go through the network together.
+    let net_jobs: Vec<&Job> = gjobs
+        .iter()
+        .zip(&estimates)
+        .filter(|(_, e)| e.is_none())
+        .map(|(j, _)| *j)
+        .collect();
+    if !net_jobs.is_empty() {
+        let mut net = network_estimates(model, &net_jobs)?.into_iter();
+        for e in estimates.iter_mut().filter(|e| e.is_none()) {
+            *e = net.next();
+        }
+    }
+    let estimates: Vec<Estimate> = estimates
+        .into_iter()
+        .map(|e| e.ok_or_else(|| DiffusionError::Plan("missing a guidance estimate".into())))
+        .collect::<Result<_, _>>()?;
+
+    let mut out = Vec::with_capacity(gjobs.len());
+    for (job, (x0, grad)) in gjobs.iter().zip(&estimates) {
+        let n = job.rig.len();
+        let (_, c) = job.current_move()?;
+        let g = job.guided_spec()?;
+        let mut xhat = job.x.clone();
+        for r in 0..job.rows {
+            let span = r * n * 3..(r + 1) * n * 3;
+            let xs = &job.x[span.clone()];
+            let (pred, gr) = (&x0[span.clone()], &grad[span.clone()]);
             // Unguided update norm (mean part) and guidance displacement norm.
             let step2: f32 = xs
                 .iter()
                 .zip(pred)
                 .map(|(&xv, &p)| (c.x0 * p + (c.x - 1.0) * xv).powi(2))
                 .sum();
-            let disp2: f32 = gr.iter().map(|v| (g.scale * v).powi(2)).sum();
+            let disp = gr.iter().map(|v| v * v).sum::<f32>().sqrt();
             let limit = g.max_ratio * step2.sqrt();
-            let disp = disp2.sqrt();
             let k = if disp > limit && disp > 0.0 {
-                g.scale * limit / disp
+                limit / disp
             } else {
-                g.scale
+                1.0
             };
-            for (o, &gv) in xhat[r * n * 3..(r + 1) * n * 3].iter_mut().zip(gr) {
-                *o -= k * gv;
+            for (o, &dv) in xhat[span].iter_mut().zip(gr) {
+                *o += k * dv;
             }
         }
-        row0 += job.rows;
         out.push(xhat);
     }
     Ok(out)

@@ -22,6 +22,14 @@
 //! ```
 //!
 //! A pin is a handle whose target is the node's current offset.
+//!
+//! [`GradientPath::Input`] replaces the first two lines for bone terms: P̂ᵗ is x with the
+//! bones of the pose x / √ᾱₜ moved towards their rest lengths ([`BoneTerm::projection`]),
+//! scaled back by √ᾱₜ and clipped the same way. That takes the network's Jacobian as
+//! `I / √ᾱₜ`, which holds where the bone-length guidance of plain sampling acts: in the last
+//! low-noise moves the network passes its input's bone noise through to x̂0
+//! (models/MODEL_CARD.md, "Why the bone error is high"). Such a move costs no differentiable
+//! forward and backward, only the shared forward.
 
 use candle_core::{Device, Tensor};
 
@@ -52,14 +60,72 @@ pub struct BoneTerm {
     pub sigma_p: f32,
 }
 
+/// Jacobi passes of [`BoneTerm::projection`]: each bone's correction is shared with its
+/// neighbours', so one pass leaves part of the error; eight remove nearly all of it.
+const PROJECTION_PASSES: usize = 8;
+
+impl BoneTerm {
+    /// The displacement, in x0 units (offset / σ_P, `n × 3` row-major), that moves the pose
+    /// `x0` towards the rest lengths of this term's bones: each pass moves both ends of every
+    /// bone along it by half its length error times `strength` (clamped to 1), averaged over
+    /// the bones at each node (position-based dynamics, a Gauss–Newton step per bone).
+    pub fn projection(&self, x0: &[f32], rest: &[[f32; 3]], strength: f32) -> Vec<f32> {
+        let n = rest.len().min(x0.len() / 3);
+        let rate = strength.clamp(0.0, 1.0);
+        let mut p: Vec<[f32; 3]> = (0..n)
+            .map(|k| std::array::from_fn(|c| rest[k][c] + self.sigma_p * x0[k * 3 + c]))
+            .collect();
+        let start = p.clone();
+        for _ in 0..PROJECTION_PASSES {
+            let mut corr = vec![[0f32; 3]; n];
+            let mut count = vec![0u32; n];
+            for &(i, j) in &self.pairs {
+                if i >= n || j >= n {
+                    continue;
+                }
+                let len = dist(&rest[i], &rest[j]);
+                let cur = dist(&p[i], &p[j]);
+                if len <= 0.0 || cur <= 1e-9 {
+                    continue;
+                }
+                let f = 0.5 * (cur - len) / cur;
+                for c in 0..3 {
+                    let d = f * (p[i][c] - p[j][c]);
+                    corr[i][c] -= d;
+                    corr[j][c] += d;
+                }
+                count[i] += 1;
+                count[j] += 1;
+            }
+            for k in 0..n {
+                if count[k] > 0 {
+                    for c in 0..3 {
+                        p[k][c] += rate * corr[k][c] / count[k] as f32;
+                    }
+                }
+            }
+        }
+        let mut out = vec![0f32; x0.len()];
+        for k in 0..n {
+            for c in 0..3 {
+                out[k * 3 + c] = (p[k][c] - start[k][c]) / self.sigma_p;
+            }
+        }
+        out
+    }
+}
+
 /// The bone-length guidance strength of plain sampling when the caller does not choose one.
 ///
 /// The last sampling step is the network's x̂0 from a pose that still carries the lowest
 /// level's noise, and most of that noise's bone-length error passes through the network
 /// (`models/examples/last_step_check.rs`). Guiding the last moves towards the rest bone
-/// lengths, with the gradient through the network (DESIGN.md §4), removes most of it: on the
-/// dev split the raw bone-length error falls from 3.7 % to 2.2 % (DDPM-100) and from 4.0 % to
-/// 2.2 % (DDIM-25), with the FSD unchanged (`models/MODEL_CARD.md`).
+/// lengths removes most of it. Since session 12 the guidance projects the input's bones
+/// ([`GradientPath::Input`]): on the dev split (fs9s1 weights) the raw bone-length error
+/// falls from 3.78 % to 1.43 % with DDPM-100 and from 3.25 % to 1.97 % with DDIM-25 at η 1,
+/// with the FSD unchanged, at no cost in speed. The gradient through the network
+/// (DESIGN.md §4), the default in sessions 6–11, gave 2.12 % and 1.93 % at 2.5 times the
+/// DDIM-25 time (`models/MODEL_CARD.md`, `models/BENCHMARKS.md`).
 pub const DEFAULT_BONE_GUIDANCE: f32 = 1.0;
 
 /// The largest bone-length guidance strength accepted.
@@ -100,6 +166,20 @@ impl BoneTerm {
     }
 }
 
+/// Where a guided move takes the gradient of the energy.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GradientPath {
+    /// Through the network, `∇ₓ E(f(x, t))` (paper, DESIGN.md §4): one differentiable
+    /// forward and one backward per guided move, on top of the shared forward.
+    #[default]
+    Network,
+    /// At the input: the bones of x / √ᾱₜ projected towards their rest lengths, the
+    /// network's Jacobian taken as `I / √ᾱₜ`, as it nearly is at the lowest noise levels. A
+    /// guided move then costs what a plain one does. Bone terms only: a spec with handles is
+    /// refused.
+    Input,
+}
+
 /// A guidance specification for one job (applies to each of its rows).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Guidance {
@@ -121,12 +201,16 @@ pub struct Guidance {
     /// noise would otherwise pass through to the pose; each guided move costs a forward and a
     /// backward more. Counting moves, not timesteps, keeps coarse DDIM plans guided too.
     pub last_moves: Option<usize>,
+    /// Where the energy's gradient is taken.
+    pub gradient: GradientPath,
 }
 
 impl Guidance {
     /// Bone-length guidance of plain sampling at `strength` (0..=[`MAX_BONE_GUIDANCE`]) over
     /// the last [`BONE_GUIDANCE_MOVES`] moves: it keeps every (node, parent) bone of non-zero
-    /// rest length. `None` when `strength` is 0 or the rig has no such bone.
+    /// rest length, projecting the input's bones ([`GradientPath::Input`]; set `gradient` to
+    /// [`GradientPath::Network`] for the gradient through the network). `None` when
+    /// `strength` is 0 or the rig has no such bone.
     pub fn bone_lengths(
         rest: &[[f32; 3]],
         parents: &[Option<usize>],
@@ -150,6 +234,7 @@ impl Guidance {
                 max_ratio: BONE_GUIDANCE_MAX_RATIO,
                 impute: false,
                 last_moves: Some(BONE_GUIDANCE_MOVES),
+                gradient: GradientPath::Input,
             }),
         )
     }
@@ -158,6 +243,12 @@ impl Guidance {
     pub fn validate(&self, rest: &[[f32; 3]]) -> Result<(), DiffusionError> {
         let n = rest.len();
         let bad = |field: &'static str, msg: String| Err(DiffusionError::Input { field, msg });
+        if self.gradient == GradientPath::Input && !self.handles.is_empty() {
+            return bad(
+                "guidance.gradient",
+                "the input path keeps bone lengths only; handles need the network path".into(),
+            );
+        }
         if self.handles.len() > MAX_TERMS {
             return bad(
                 "guidance.handles",

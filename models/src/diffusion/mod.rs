@@ -13,7 +13,8 @@ pub mod step;
 
 pub use engine::{Job, JobKind, JobSpec, MAX_ROWS, Sampler, step_jobs};
 pub use guidance::{
-    BONE_GUIDANCE_MOVES, BoneTerm, DEFAULT_BONE_GUIDANCE, Guidance, Handle, MAX_BONE_GUIDANCE,
+    BONE_GUIDANCE_MOVES, BoneTerm, DEFAULT_BONE_GUIDANCE, GradientPath, Guidance, Handle,
+    MAX_BONE_GUIDANCE,
 };
 pub use sample::{decode, guided, interpolate, invert, run_to_completion, sample, slerp};
 pub use schedule::{Schedule, ScheduleError};
