@@ -103,8 +103,8 @@ pub struct Job {
     cursor: usize,
     rngs: Vec<ChaCha8Rng>,
     guidance: Option<Guidance>,
-    /// The network's x̂0 of the last move, kept only for [`GradientPath::Input`] guidance,
-    /// whose clip measures the unguided update with it.
+    /// The network's x̂0 of the last move, kept only when the next move is guided on the
+    /// [`GradientPath::Input`] path, whose clip measures the unguided update with it.
     last_x0: Option<Vec<f32>>,
 }
 
@@ -323,19 +323,23 @@ pub fn step_jobs(
                 *xv = v;
             }
         }
-        if job
+        let first = row0;
+        row0 += job.rows;
+        job.cursor += 1;
+        // An input-path guided move measures its clip with this move's x̂0: keep it only
+        // when the next move is one.
+        let input_path = job
             .guidance
             .as_ref()
-            .is_some_and(|g| g.gradient == GradientPath::Input)
-        {
-            let mut kept = Vec::with_capacity(job.rows * n * 3);
+            .is_some_and(|g| g.gradient == GradientPath::Input);
+        if input_path && job.guided_now() {
+            let mut kept = job.last_x0.take().unwrap_or_default();
+            kept.clear();
             for r in 0..job.rows {
-                kept.extend_from_slice(&x0[(row0 + r) * jmax * 3..][..n * 3]);
+                kept.extend_from_slice(&x0[(first + r) * jmax * 3..][..n * 3]);
             }
             job.last_x0 = Some(kept);
         }
-        row0 += job.rows;
-        job.cursor += 1;
     }
     Ok(())
 }
