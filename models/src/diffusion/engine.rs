@@ -16,6 +16,7 @@
 //! never from the device RNG, so the same seed, rig and plan give bit-identical results
 //! when run in the same batch arrangement.
 
+use std::borrow::Cow;
 use std::sync::Arc;
 
 use candle_core::{DType, Tensor, Var};
@@ -244,6 +245,13 @@ impl Job {
             .ok_or_else(|| DiffusionError::Plan("unguided job in the guided batch".into()))
     }
 
+    /// Whether this job's guidance takes the input path ([`GradientPath::Input`]).
+    fn guides_at_input(&self) -> bool {
+        self.guidance
+            .as_ref()
+            .is_some_and(|g| g.gradient == GradientPath::Input)
+    }
+
     /// The current move, for a job that is not done.
     fn current_move(&self) -> Result<(Move, Coeffs), DiffusionError> {
         self.current()
@@ -328,11 +336,7 @@ pub fn step_jobs(
         job.cursor += 1;
         // An input-path guided move measures its clip with this move's x̂0: keep it only
         // when the next move is one.
-        let input_path = job
-            .guidance
-            .as_ref()
-            .is_some_and(|g| g.gradient == GradientPath::Input);
-        if input_path && job.guided_now() {
+        if job.guides_at_input() && job.guided_now() {
             let mut kept = job.last_x0.take().unwrap_or_default();
             kept.clear();
             for r in 0..job.rows {
@@ -456,11 +460,15 @@ fn energy_gradient(
 /// Per guided job, `rows × n × 3` each: the x̂0 that the clip measures the unguided update
 /// with, and the guidance displacement before the clip (−s·∇E through the network, or the
 /// input's bone projection).
-type Estimate = (Vec<f32>, Vec<f32>);
+/// The x̂0 is borrowed from the job on the input path.
+type Estimate<'a> = (Cow<'a, [f32]>, Vec<f32>);
 
 /// [`Estimate`]s through the network for `gjobs`: one differentiable forward and backward
 /// over all their rows, in slices.
-fn network_estimates(model: &Denoiser, gjobs: &[&Job]) -> Result<Vec<Estimate>, DiffusionError> {
+fn network_estimates<'a>(
+    model: &Denoiser,
+    gjobs: &[&Job],
+) -> Result<Vec<Estimate<'a>>, DiffusionError> {
     let inputs: Vec<&[f32]> = gjobs.iter().map(|j| j.x.as_slice()).collect();
     let (x, t, rows, jmax) = assemble(gjobs, &inputs)?;
     let mut grow = Vec::with_capacity(rows.len());
@@ -497,7 +505,7 @@ fn network_estimates(model: &Denoiser, gjobs: &[&Job]) -> Result<Vec<Estimate>, 
             jg.extend(grad[base..base + n * 3].iter().map(|g| -scale * g));
         }
         row0 += job.rows;
-        out.push((jx, jg));
+        out.push((Cow::Owned(jx), jg));
     }
     Ok(out)
 }
@@ -505,7 +513,10 @@ fn network_estimates(model: &Denoiser, gjobs: &[&Job]) -> Result<Vec<Estimate>, 
 /// The [`Estimate`] at the input for `job` ([`GradientPath::Input`]): the last move's x̂0,
 /// and the bone projection of the pose x / √ᾱₜ scaled back by √ᾱₜ. `None` before the job's
 /// first move, when there is no x̂0 yet.
-fn input_estimate(schedule: &Schedule, job: &Job) -> Result<Option<Estimate>, DiffusionError> {
+fn input_estimate<'a>(
+    schedule: &Schedule,
+    job: &'a Job,
+) -> Result<Option<Estimate<'a>>, DiffusionError> {
     let Some(last_x0) = &job.last_x0 else {
         return Ok(None);
     };
@@ -524,7 +535,7 @@ fn input_estimate(schedule: &Schedule, job: &Job) -> Result<Option<Estimate>, Di
             }
         }
     }
-    Ok(Some((last_x0.clone(), disp)))
+    Ok(Some((Cow::Borrowed(last_x0.as_slice()), disp)))
 }
 
 /// The guided inputs P̂ᵗ of the jobs `guided` (indices into `jobs`), one vector each.
@@ -537,11 +548,7 @@ fn guide(
     let gjobs: Vec<&Job> = guided.iter().map(|&i| &*jobs[i]).collect();
     let mut estimates: Vec<Option<Estimate>> = Vec::with_capacity(gjobs.len());
     for job in &gjobs {
-        let input = job
-            .guidance
-            .as_ref()
-            .is_some_and(|g| g.gradient == GradientPath::Input);
-        estimates.push(if input {
+        estimates.push(if job.guides_at_input() {
             input_estimate(schedule, job)?
         } else {
             None
