@@ -15,9 +15,7 @@ mod common;
 
 use anyhow::Context;
 
-use models::data::split::Split;
 use models::diffusion::{self, BoneTerm, GradientPath, Guidance, Sampler};
-use models::eval;
 use std::sync::Arc;
 
 fn main() -> anyhow::Result<()> {
@@ -39,34 +37,11 @@ fn main() -> anyhow::Result<()> {
         None => Sampler::Ddpm,
     };
     let nc = configs.len() + 1;
-    let mut ratios = vec![Vec::new(); nc];
-    let mut sums = vec![[0f64; 4]; nc];
+    let mut tallies = vec![common::Tally::default(); nc];
     let mut secs = vec![0f64; nc];
-    for (ri, r) in ds.rigs.iter().filter(|r| r.split == Split::Dev).enumerate() {
+    for sr in common::scored_dev_rigs(&ds)? {
+        let r = sr.rig;
         let prep = Arc::new(r.prepare(&loaded)?);
-        let n = r.rest.len();
-        let gt: Vec<Vec<[f32; 3]>> = r
-            .offsets
-            .iter()
-            .map(|f| {
-                f.iter()
-                    .zip(&r.rest)
-                    .map(|(o, q)| [q[0] + o[0], q[1] + o[1], q[2] + o[2]])
-                    .collect()
-            })
-            .collect();
-        let seed = 7 + ri as u64;
-        let base = eval::score_baselines(&r.rest, &r.parents, &gt, seed)?;
-        let denom = base
-            .iter()
-            .filter(|(k, _)| {
-                matches!(
-                    k,
-                    eval::Baseline::Gaussian | eval::Baseline::RandomRotations
-                )
-            })
-            .map(|(_, s)| s.fsd)
-            .fold(f64::INFINITY, f64::min);
         let pairs: Vec<(usize, usize)> = r
             .parents
             .iter()
@@ -77,12 +52,11 @@ fn main() -> anyhow::Result<()> {
                 d > 1e-12
             })
             .collect();
-        let name = r.path.rsplit('/').next().unwrap_or(&r.path);
-        print!("{name:24}");
+        print!("{:24}", sr.name());
         for c in 0..nc {
             let t0 = std::time::Instant::now();
             let x = if c == 0 {
-                diffusion::sample(model, &prep, count, sampler, seed)?
+                diffusion::sample(model, &prep, count, sampler, sr.seed)?
             } else {
                 let (s, mr, lt) = configs[c - 1];
                 let g = Guidance {
@@ -98,47 +72,22 @@ fn main() -> anyhow::Result<()> {
                     last_moves: Some(lt),
                     gradient: GradientPath::Network,
                 };
-                diffusion::guided(model, &prep, count, sampler, g, seed, None)?
+                diffusion::guided(model, &prep, count, sampler, g, sr.seed, None)?
             };
             secs[c] += t0.elapsed().as_secs_f64();
-            let poses: Vec<Vec<[f32; 3]>> = x
-                .chunks(n * 3)
-                .map(|x0| {
-                    (0..n)
-                        .map(|j| {
-                            std::array::from_fn(|k| r.rest[j][k] + x0[j * 3 + k] * meta.sigma_p)
-                        })
-                        .collect()
-                })
-                .collect();
-            let s = eval::score(&poses, &gt, &r.rest, &r.parents, seed)?;
-            ratios[c].push(s.fsd / denom);
-            for (a, v) in sums[c]
-                .iter_mut()
-                .zip([s.precision, s.recall, s.bone_err, s.spread])
-            {
-                *a += v;
-            }
-            print!("  {:.3}/{:.2}%", s.fsd / denom, s.bone_err * 100.0);
+            let s = sr.score(&x, meta.sigma_p)?;
+            let ratio = tallies[c].add(&s, sr.denom);
+            print!("  {ratio:.3}/{:.2}%", s.bone_err * 100.0);
         }
         println!();
     }
-    let m = ratios[0].len() as f64;
     for c in 0..nc {
         let label = if c == 0 {
             "unguided".to_string()
         } else {
             format!("{:?}", configs[c - 1])
         };
-        println!(
-            "{label:24} ratio {:.3} P {:.3} R {:.3} bone {:.2}% spread {:.3}  {:.1}s",
-            eval::geometric_mean(&ratios[c])?,
-            sums[c][0] / m,
-            sums[c][1] / m,
-            sums[c][2] / m * 100.0,
-            sums[c][3] / m,
-            secs[c]
-        );
+        println!("{label:24} {}  {:.1}s", tallies[c].summary()?, secs[c]);
     }
     Ok(())
 }

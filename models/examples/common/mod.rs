@@ -53,3 +53,127 @@ pub fn ddim_offsets(
         })
         .collect())
 }
+
+/// One dev rig set up for scoring samples as `vips-eval` scores them: its ground-truth poses,
+/// the FSD of the better of the gaussian and random-rotations baselines (the ratio's
+/// denominator) and `vips-eval`'s seed for it.
+// Not every example scores.
+#[allow(dead_code)]
+pub struct ScoredRig<'a> {
+    /// The rig.
+    pub rig: &'a RigRecord,
+    /// Every ground-truth frame as node positions (normalised frame).
+    pub gt: Vec<Vec<[f32; 3]>>,
+    /// FSD of the better baseline.
+    pub denom: f64,
+    /// The sampling and scoring seed `vips-eval` uses for this rig.
+    pub seed: u64,
+}
+
+/// The dev rigs of `ds`, in `vips-eval`'s order and with its seeds.
+#[allow(dead_code)]
+pub fn scored_dev_rigs(ds: &Dataset) -> anyhow::Result<Vec<ScoredRig<'_>>> {
+    use models::eval;
+    ds.rigs
+        .iter()
+        .filter(|r| r.split == models::data::split::Split::Dev)
+        .enumerate()
+        .map(|(ri, rig)| {
+            let gt: Vec<Vec<[f32; 3]>> = rig
+                .offsets
+                .iter()
+                .map(|f| {
+                    f.iter()
+                        .zip(&rig.rest)
+                        .map(|(o, q)| [q[0] + o[0], q[1] + o[1], q[2] + o[2]])
+                        .collect()
+                })
+                .collect();
+            let seed = 7 + ri as u64;
+            let denom = eval::score_baselines(&rig.rest, &rig.parents, &gt, seed)?
+                .iter()
+                .filter(|(k, _)| {
+                    matches!(
+                        k,
+                        eval::Baseline::Gaussian | eval::Baseline::RandomRotations
+                    )
+                })
+                .map(|(_, s)| s.fsd)
+                .fold(f64::INFINITY, f64::min);
+            Ok(ScoredRig {
+                rig,
+                gt,
+                denom,
+                seed,
+            })
+        })
+        .collect()
+}
+
+#[allow(dead_code)]
+impl ScoredRig<'_> {
+    /// The file name of the rig.
+    pub fn name(&self) -> &str {
+        self.rig.path.rsplit('/').next().unwrap_or(&self.rig.path)
+    }
+
+    /// Scores flat samples `x` (`[count · n · 3]`, in units of σ_P, as the samplers return
+    /// them) against the ground truth.
+    pub fn score(&self, x: &[f32], sigma_p: f32) -> anyhow::Result<models::eval::RigScores> {
+        let (rest, n) = (&self.rig.rest, self.rig.rest.len());
+        let poses: Vec<Vec<[f32; 3]>> = x
+            .chunks(n * 3)
+            .map(|x0| {
+                (0..n)
+                    .map(|j| std::array::from_fn(|k| rest[j][k] + x0[j * 3 + k] * sigma_p))
+                    .collect()
+            })
+            .collect();
+        Ok(models::eval::score(
+            &poses,
+            &self.gt,
+            rest,
+            &self.rig.parents,
+            self.seed,
+        )?)
+    }
+}
+
+/// Per-configuration totals over the dev rigs: FSD ratios (for the geometric mean) and the
+/// sums of precision, recall, bone error and spread.
+#[allow(dead_code)]
+#[derive(Clone, Default)]
+pub struct Tally {
+    ratios: Vec<f64>,
+    sums: [f64; 4],
+}
+
+#[allow(dead_code)]
+impl Tally {
+    /// Adds one rig's scores; returns its FSD ratio.
+    pub fn add(&mut self, s: &models::eval::RigScores, denom: f64) -> f64 {
+        let ratio = s.fsd / denom;
+        self.ratios.push(ratio);
+        for (a, v) in self
+            .sums
+            .iter_mut()
+            .zip([s.precision, s.recall, s.bone_err, s.spread])
+        {
+            *a += v;
+        }
+        ratio
+    }
+
+    /// `ratio R P P R R bone B% spread S` over the rigs added so far.
+    pub fn summary(&self) -> anyhow::Result<String> {
+        let m = self.ratios.len().max(1) as f64;
+        Ok(format!(
+            "ratio {:.3} P {:.3} R {:.3} bone {:.2}% spread {:.3}",
+            models::eval::geometric_mean(&self.ratios)?,
+            self.sums[0] / m,
+            self.sums[1] / m,
+            self.sums[2] / m * 100.0,
+            self.sums[3] / m
+        ))
+    }
+}
