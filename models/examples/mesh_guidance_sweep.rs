@@ -18,7 +18,7 @@
 mod common;
 
 use anyhow::Context;
-use candle_core::{DType, Tensor};
+use candle_core::Tensor;
 use models::data::RigRecord;
 use models::diffusion::step::ddim_moves;
 use models::net::{Denoiser, PreparedRig};
@@ -45,7 +45,7 @@ fn sample(
     };
     for mv in ddim_moves(model.schedule(), steps, eta)? {
         let xt = Tensor::from_slice(&x, (count, n, 3), dev)?;
-        let t = Tensor::full(mv.model_t() as f32, count, dev)?.to_dtype(DType::F32)?;
+        let t = Tensor::full(mv.model_t() as f32, count, dev)?;
         let mut x0 = x0_of(rigs.0, &xt, &t)?;
         if w != 0.0 {
             let bare = x0_of(rigs.1, &xt, &t)?;
