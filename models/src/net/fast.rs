@@ -650,6 +650,22 @@ fn attention_row<const F: bool, const W: usize>(
         for (i, qi) in q.chunks_exact(dh).enumerate() {
             let qei = &qe[i * r..(i + 1) * r];
             let onehot = &rel.onehot[i * r * npad..(i + 1) * r * npad];
+            #[cfg(target_arch = "x86_64")]
+            if F && W == 16 && isa() == Isa::Avx512 {
+                let q = avx512::Query {
+                    q: qi,
+                    qe: qei,
+                    kb: kb.as_flattened(),
+                    ke: &ke,
+                    onehot,
+                    vb: vb.as_flattened(),
+                    n,
+                };
+                let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
+                // SAFETY: isa() detected AVX-512F and FMA on this CPU.
+                unsafe { q.run(&mut logits, dst) };
+                continue;
+            }
             // Scores, per block of W keys: q·k plus the relation bias
             // Σ_c (q·E_q[c] + k·E_k[c])·onehot[i, c, j] (R multiply-adds per block, where
             // looking the classes up would cost 4 scalar loads per key).
@@ -687,6 +703,179 @@ fn attention_row<const F: bool, const W: usize>(
                     *o = a * inv;
                 }
             }
+        }
+    }
+}
+
+/// The per-query loop of [`attention_row`] in AVX-512 intrinsics (16-lane blocks).
+///
+/// The portable loop keeps each key block's sum in one accumulator, so every multiply-add
+/// waits on the one before it (perf showed the relation-bias chain as the hottest spot).
+/// Here four key blocks, and two output blocks, are worked at once, two accumulators each:
+/// eight independent chains, which the compiler would not keep in registers from the
+/// portable array code.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// One query of one head, over the row's gathered keys and values (16-lane layouts of
+    /// [`super::attention_row`]: `kb[(jb·dh + e)·16 + t]`, `ke[c·npad + j]`,
+    /// `vb[(cb·n + j)·16 + t]`, `onehot[c·npad + j]`).
+    pub(super) struct Query<'a> {
+        pub q: &'a [f32],
+        pub qe: &'a [f32],
+        pub kb: &'a [f32],
+        pub ke: &'a [f32],
+        pub onehot: &'a [f32],
+        pub vb: &'a [f32],
+        pub n: usize,
+    }
+
+    impl Query<'_> {
+        /// Softmax-weighted values of this query into `dst` (`[dh]`), with `logits`
+        /// (`[nb·16]`) as scratch.
+        ///
+        /// # Safety
+        /// The CPU must support AVX-512F and FMA.
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        pub(super) unsafe fn run(&self, logits: &mut [f32], dst: &mut [f32]) {
+            let (dh, r, n) = (self.q.len(), self.qe.len(), self.n);
+            let nb = n.div_ceil(16);
+            let npad = nb * 16;
+            let db = dh.div_ceil(16);
+            // Every pointer read below stays inside these bounds.
+            assert!(
+                self.kb.len() >= nb * dh * 16
+                    && self.ke.len() >= r * npad
+                    && self.onehot.len() >= r * npad
+                    && self.vb.len() >= db * n * 16
+                    && logits.len() >= npad
+                    && dst.len() == dh,
+                "attention buffers do not match {n} keys × {dh} dims × {r} classes"
+            );
+            let mut jb = 0;
+            while jb + 4 <= nb {
+                // SAFETY: blocks jb..jb+4 are < nb (bounds asserted above).
+                unsafe { self.scores::<4>(jb, logits) };
+                jb += 4;
+            }
+            while jb < nb {
+                // SAFETY: as above.
+                unsafe { self.scores::<1>(jb, logits) };
+                jb += 1;
+            }
+            let max = super::lanes_max::<16>(&logits[..n]);
+            for l in logits.iter_mut() {
+                *l = super::fast_exp::<true>(*l - max);
+            }
+            let inv = 1.0 / super::lanes_sum::<16>(&logits[..n]);
+            let mut cb = 0;
+            while cb < db {
+                let g = if cb + 1 < db { 2 } else { 1 };
+                // SAFETY: blocks cb..cb+g are < db (bounds asserted above).
+                let acc = unsafe { self.values(cb, g, &logits[..n]) };
+                for (u, a) in acc.iter().take(g).enumerate() {
+                    let lo = (cb + u) * 16;
+                    let len = (dh - lo).min(16);
+                    let mask: __mmask16 = ((1u32 << len) - 1) as u16;
+                    // SAFETY: lanes lo..lo+len are inside dst.
+                    unsafe {
+                        _mm512_mask_storeu_ps(
+                            dst.as_mut_ptr().add(lo),
+                            mask,
+                            _mm512_mul_ps(*a, _mm512_set1_ps(inv)),
+                        )
+                    };
+                }
+                cb += g;
+            }
+        }
+
+        /// Logits of key blocks `jb0..jb0+G` into `logits`: q·k plus the relation bias
+        /// Σ_c (q·E_q[c] + k·E_k[c])·onehot[c, j], even terms and odd terms in separate
+        /// accumulators.
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        #[inline]
+        unsafe fn scores<const G: usize>(&self, jb0: usize, logits: &mut [f32]) {
+            let dh = self.q.len();
+            let npad = self.n.div_ceil(16) * 16;
+            let (kb, ke, oh) = (self.kb.as_ptr(), self.ke.as_ptr(), self.onehot.as_ptr());
+            let mut a = [_mm512_setzero_ps(); G];
+            let mut b = [_mm512_setzero_ps(); G];
+            // SAFETY (all loads): offsets are below nb·dh·16 and r·npad, asserted in run.
+            unsafe {
+                let mut e = 0;
+                while e + 1 < dh {
+                    let (s0, s1) = (_mm512_set1_ps(self.q[e]), _mm512_set1_ps(self.q[e + 1]));
+                    for u in 0..G {
+                        let at = ((jb0 + u) * dh + e) * 16;
+                        a[u] = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), a[u]);
+                        b[u] = _mm512_fmadd_ps(s1, _mm512_loadu_ps(kb.add(at + 16)), b[u]);
+                    }
+                    e += 2;
+                }
+                if e < dh {
+                    let s0 = _mm512_set1_ps(self.q[e]);
+                    for (u, a) in a.iter_mut().enumerate() {
+                        let at = ((jb0 + u) * dh + e) * 16;
+                        *a = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), *a);
+                    }
+                }
+                for (c, &qc) in self.qe.iter().enumerate() {
+                    let t = _mm512_set1_ps(qc);
+                    for u in 0..G {
+                        let at = c * npad + (jb0 + u) * 16;
+                        let x = _mm512_add_ps(t, _mm512_loadu_ps(ke.add(at)));
+                        let m = _mm512_loadu_ps(oh.add(at));
+                        if c % 2 == 0 {
+                            a[u] = _mm512_fmadd_ps(x, m, a[u]);
+                        } else {
+                            b[u] = _mm512_fmadd_ps(x, m, b[u]);
+                        }
+                    }
+                }
+                for u in 0..G {
+                    _mm512_storeu_ps(
+                        logits.as_mut_ptr().add((jb0 + u) * 16),
+                        _mm512_add_ps(a[u], b[u]),
+                    );
+                }
+            }
+        }
+
+        /// `Σ_j w[j]·v_j` for value blocks `cb0..cb0+g` (g is 1 or 2), four accumulators
+        /// per block over j mod 4.
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        #[inline]
+        unsafe fn values(&self, cb0: usize, g: usize, w: &[f32]) -> [__m512; 2] {
+            let n = self.n;
+            let vb = self.vb.as_ptr();
+            let mut acc = [[_mm512_setzero_ps(); 4]; 2];
+            // SAFETY (all loads): (cb·n + j)·16 + 15 < db·n·16, asserted in run; the second
+            // block is read only when g is 2.
+            unsafe {
+                let row = |cb: usize, j: usize| _mm512_loadu_ps(vb.add(((cb0 + cb) * n + j) * 16));
+                let mut j = 0;
+                while j + 4 <= n {
+                    for u in 0..4 {
+                        let s = _mm512_set1_ps(w[j + u]);
+                        acc[0][u] = _mm512_fmadd_ps(s, row(0, j + u), acc[0][u]);
+                        if g == 2 {
+                            acc[1][u] = _mm512_fmadd_ps(s, row(1, j + u), acc[1][u]);
+                        }
+                    }
+                    j += 4;
+                }
+                while j < n {
+                    let s = _mm512_set1_ps(w[j]);
+                    acc[0][0] = _mm512_fmadd_ps(s, row(0, j), acc[0][0]);
+                    if g == 2 {
+                        acc[1][0] = _mm512_fmadd_ps(s, row(1, j), acc[1][0]);
+                    }
+                    j += 1;
+                }
+            }
+            acc.map(|a| _mm512_add_ps(_mm512_add_ps(a[0], a[1]), _mm512_add_ps(a[2], a[3])))
         }
     }
 }
@@ -803,39 +992,45 @@ mod tests {
 
     #[test]
     fn attention_lane_widths_and_isas_agree() {
-        // 13 nodes and head width 24: neither is a multiple of 8 or 16, so every
-        // remainder path runs.
-        let (n, heads, dh, r) = (13, 2, 24, 4);
-        let dims = AttnDims {
-            joints: n,
-            heads,
-            head_dim: dh,
-            relations: r,
-        };
-        let width = 3 * heads * dh + 2 * heads * r;
-        let p = values(n * width, 7);
-        let classes = (0..n * n)
-            .map(|i| [(i % r) as u8, ((i / 3) % r) as u8])
-            .collect();
-        let rel = RelIndex::new(n, r, classes).unwrap();
-        let run = |f: fn(AttnDims, &RelIndex, &[f32], &mut [f32])| {
-            let mut out = vec![0f32; n * heads * dh];
-            f(dims, &rel, &p, &mut out);
-            out
-        };
-        let reference = run(attention_row::<false, 8>);
-        assert!(
-            reference.iter().any(|v| v.abs() > 1e-3),
-            "output is all zeros"
-        );
-        for (name, out) in [
-            ("portable, 16 lanes", run(attention_row::<false, 16>)),
-            ("fma, 8 lanes", run(attention_row::<true, 8>)),
-            ("fma, 16 lanes", run(attention_row::<true, 16>)),
-            ("this CPU's build", run(attention_row_isa)),
-        ] {
-            let diff = max_abs_diff(&reference, &out);
-            assert!(diff < 1e-5, "{name}: max abs diff {diff}");
+        // (nodes, heads, head width, classes). 13 nodes and width 24 are multiples of
+        // neither 8 nor 16, so every remainder path runs; 70 nodes make five 16-key blocks
+        // (a group of four and one more) and width 40 three value blocks (a pair and one);
+        // width 17 and 3 classes are odd, for the unpaired last term of each sum.
+        for (n, heads, dh, r) in [(13, 2, 24, 4), (70, 2, 40, 5), (50, 3, 17, 3)] {
+            let dims = AttnDims {
+                joints: n,
+                heads,
+                head_dim: dh,
+                relations: r,
+            };
+            let width = 3 * heads * dh + 2 * heads * r;
+            let p = values(n * width, 7);
+            let classes = (0..n * n)
+                .map(|i| [(i % r) as u8, ((i / 3) % r) as u8])
+                .collect();
+            let rel = RelIndex::new(n, r, classes).unwrap();
+            let run = |f: fn(AttnDims, &RelIndex, &[f32], &mut [f32])| {
+                let mut out = vec![0f32; n * heads * dh];
+                f(dims, &rel, &p, &mut out);
+                out
+            };
+            let reference = run(attention_row::<false, 8>);
+            assert!(
+                reference.iter().any(|v| v.abs() > 1e-3),
+                "{n} nodes: output is all zeros"
+            );
+            for (name, out) in [
+                ("portable, 16 lanes", run(attention_row::<false, 16>)),
+                ("fma, 8 lanes", run(attention_row::<true, 8>)),
+                (
+                    "fma, 16 lanes (AVX-512 intrinsics where the CPU has them)",
+                    run(attention_row::<true, 16>),
+                ),
+                ("this CPU's build", run(attention_row_isa)),
+            ] {
+                let diff = max_abs_diff(&reference, &out);
+                assert!(diff < 1e-5, "{n} nodes, {name}: max abs diff {diff}");
+            }
         }
     }
 
