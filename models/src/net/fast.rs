@@ -621,10 +621,17 @@ fn attention_row<const F: bool, const W: usize>(
     let n = rel.n;
     let (nb, db) = (n.div_ceil(W), dh.div_ceil(W));
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut q = vec![0f32; n * dh];
+    // The AVX-512 query loop reads q, its relation projections and v straight from `p`;
+    // only the keys need gathering into blocks.
+    #[cfg(target_arch = "x86_64")]
+    let wide = F && W == 16 && isa() == Isa::Avx512;
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = false;
+    let (qlen, vlen) = if wide { (0, 0) } else { (n * dh, db * n) };
+    let mut q = vec![0f32; qlen];
     let mut kb = vec![[0f32; W]; nb * dh]; // kb[jb·dh + e][t] = k[jb·W + t][e]
-    let mut vb = vec![[0f32; W]; db * n]; // vb[cb·n + j][t] = v[j][cb·W + t]
-    let mut qe = vec![0f32; n * r];
+    let mut vb = vec![[0f32; W]; vlen]; // vb[cb·n + j][t] = v[j][cb·W + t]
+    let mut qe = vec![0f32; if wide { 0 } else { n * r }];
     let npad = rel.npad;
     let mut ke = vec![0f32; r * npad]; // ke[c·npad + j] = k_j·E_k[c], zero for j ≥ n
     let mut logits = vec![0f32; nb * W];
@@ -632,40 +639,48 @@ fn attention_row<const F: bool, const W: usize>(
         let (qo, ko, vo) = (h * dh, d + h * dh, 2 * d + h * dh);
         let (qeo, keo) = (3 * d + h * r, 3 * d + nh * r + h * r);
         for (j, pj) in p.chunks_exact(width).take(n).enumerate() {
-            for (dst, &src) in q[j * dh..(j + 1) * dh].iter_mut().zip(&pj[qo..qo + dh]) {
-                *dst = src * scale;
-            }
             let (jb, t) = (j / W, j % W);
             for (e, blk) in kb[jb * dh..(jb + 1) * dh].iter_mut().enumerate() {
                 blk[t] = pj[ko + e];
+            }
+            for (c, &x) in pj[keo..keo + r].iter().enumerate() {
+                ke[c * npad + j] = x;
+            }
+            if wide {
+                continue;
+            }
+            for (dst, &src) in q[j * dh..(j + 1) * dh].iter_mut().zip(&pj[qo..qo + dh]) {
+                *dst = src * scale;
             }
             for (e, &x) in pj[vo..vo + dh].iter().enumerate() {
                 vb[(e / W) * n + j][e % W] = x;
             }
             qe[j * r..(j + 1) * r].copy_from_slice(&pj[qeo..qeo + r]);
-            for (c, &x) in pj[keo..keo + r].iter().enumerate() {
-                ke[c * npad + j] = x;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if wide {
+            for i in 0..n {
+                let pi = &p[i * width..(i + 1) * width];
+                let q = avx512::Query {
+                    q: &pi[qo..qo + dh],
+                    scale,
+                    qe: &pi[qeo..qeo + r],
+                    kb: kb.as_flattened(),
+                    ke: &ke,
+                    onehot: &rel.onehot[i * r * npad..(i + 1) * r * npad],
+                    v: &p[vo..],
+                    stride: width,
+                    n,
+                };
+                let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
+                // SAFETY: `wide` is set only when isa() detected AVX-512F and FMA.
+                unsafe { q.run(&mut logits, dst) };
             }
+            continue;
         }
         for (i, qi) in q.chunks_exact(dh).enumerate() {
             let qei = &qe[i * r..(i + 1) * r];
             let onehot = &rel.onehot[i * r * npad..(i + 1) * r * npad];
-            #[cfg(target_arch = "x86_64")]
-            if F && W == 16 && isa() == Isa::Avx512 {
-                let q = avx512::Query {
-                    q: qi,
-                    qe: qei,
-                    kb: kb.as_flattened(),
-                    ke: &ke,
-                    onehot,
-                    vb: vb.as_flattened(),
-                    n,
-                };
-                let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
-                // SAFETY: isa() detected AVX-512F and FMA on this CPU.
-                unsafe { q.run(&mut logits, dst) };
-                continue;
-            }
             // Scores, per block of W keys: q·k plus the relation bias
             // Σ_c (q·E_q[c] + k·E_k[c])·onehot[i, c, j] (R multiply-adds per block, where
             // looking the classes up would cost 4 scalar loads per key).
@@ -718,16 +733,20 @@ fn attention_row<const F: bool, const W: usize>(
 mod avx512 {
     use std::arch::x86_64::*;
 
-    /// One query of one head, over the row's gathered keys and values (16-lane layouts of
+    /// One query of one head, over the row's gathered keys (16-lane layouts of
     /// [`super::attention_row`]: `kb[(jb·dh + e)·16 + t]`, `ke[c·npad + j]`,
-    /// `vb[(cb·n + j)·16 + t]`, `onehot[c·npad + j]`).
+    /// `onehot[c·npad + j]`) and its values in place.
     pub(super) struct Query<'a> {
+        /// The query (unscaled) and its relation projections, read from the projection row.
         pub q: &'a [f32],
+        pub scale: f32,
         pub qe: &'a [f32],
         pub kb: &'a [f32],
         pub ke: &'a [f32],
         pub onehot: &'a [f32],
-        pub vb: &'a [f32],
+        /// Key j's value is `v[j·stride ..][..dh]` (the projection rows from this head's v).
+        pub v: &'a [f32],
+        pub stride: usize,
         pub n: usize,
     }
 
@@ -748,7 +767,7 @@ mod avx512 {
                 self.kb.len() >= nb * dh * 16
                     && self.ke.len() >= r * npad
                     && self.onehot.len() >= r * npad
-                    && self.vb.len() >= db * n * 16
+                    && self.v.len() >= (n - 1) * self.stride + dh
                     && logits.len() >= npad
                     && dst.len() == dh,
                 "attention buffers do not match {n} keys × {dh} dims × {r} classes"
@@ -806,7 +825,10 @@ mod avx512 {
             unsafe {
                 let mut e = 0;
                 while e + 1 < dh {
-                    let (s0, s1) = (_mm512_set1_ps(self.q[e]), _mm512_set1_ps(self.q[e + 1]));
+                    let (s0, s1) = (
+                        _mm512_set1_ps(self.q[e] * self.scale),
+                        _mm512_set1_ps(self.q[e + 1] * self.scale),
+                    );
                     for u in 0..G {
                         let at = ((jb0 + u) * dh + e) * 16;
                         a[u] = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), a[u]);
@@ -815,7 +837,7 @@ mod avx512 {
                     e += 2;
                 }
                 if e < dh {
-                    let s0 = _mm512_set1_ps(self.q[e]);
+                    let s0 = _mm512_set1_ps(self.q[e] * self.scale);
                     for (u, a) in a.iter_mut().enumerate() {
                         let at = ((jb0 + u) * dh + e) * 16;
                         *a = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), *a);
@@ -848,13 +870,20 @@ mod avx512 {
         #[target_feature(enable = "avx512f,avx2,fma")]
         #[inline]
         unsafe fn values(&self, cb0: usize, g: usize, w: &[f32]) -> [__m512; 2] {
-            let n = self.n;
-            let vb = self.vb.as_ptr();
+            let (n, dh) = (self.n, self.q.len());
+            let v = self.v.as_ptr();
+            let masks: [__mmask16; 2] = std::array::from_fn(|u| {
+                let len = dh.saturating_sub((cb0 + u) * 16).min(16);
+                ((1u32 << len) - 1) as u16
+            });
             let mut acc = [[_mm512_setzero_ps(); 4]; 2];
-            // SAFETY (all loads): (cb·n + j)·16 + 15 < db·n·16, asserted in run; the second
-            // block is read only when g is 2.
+            // SAFETY (all loads): lanes past the head width are masked off, so every read is
+            // below (n − 1)·stride + dh, asserted in run; the second block is read only when
+            // g is 2.
             unsafe {
-                let row = |cb: usize, j: usize| _mm512_loadu_ps(vb.add(((cb0 + cb) * n + j) * 16));
+                let row = |cb: usize, j: usize| {
+                    _mm512_maskz_loadu_ps(masks[cb], v.add(j * self.stride + (cb0 + cb) * 16))
+                };
                 let mut j = 0;
                 while j + 4 <= n {
                     for u in 0..4 {
