@@ -724,8 +724,9 @@ fn attention_row<const F: bool, const W: usize>(
 
 /// The per-query loop of [`attention_row`] in AVX-512 intrinsics (16-lane blocks).
 ///
-/// The portable loop keeps each key block's sum in one accumulator, so every multiply-add
-/// waits on the one before it (perf showed the relation-bias chain as the hottest spot).
+/// The portable loop works one key block at a time, with two to four accumulators, so its
+/// multiply-adds wait on each other (perf showed the relation-bias chain as the hottest
+/// spot).
 /// Here four key blocks, and two output blocks, are worked at once, two accumulators each:
 /// eight independent chains, which the compiler would not keep in registers from the
 /// portable array code.
@@ -737,16 +738,23 @@ mod avx512 {
     /// [`super::attention_row`]: `kb[(jb·dh + e)·16 + t]`, `ke[c·npad + j]`,
     /// `onehot[c·npad + j]`) and its values in place.
     pub(super) struct Query<'a> {
-        /// The query (unscaled) and its relation projections, read from the projection row.
+        /// The query (`[dh]`, unscaled), read from its projection row.
         pub q: &'a [f32],
+        /// 1/√dh, applied as the query is read.
         pub scale: f32,
+        /// The query's relation projections q·E_q[c] (`[R]`).
         pub qe: &'a [f32],
+        /// The row's keys in 16-key blocks.
         pub kb: &'a [f32],
+        /// The keys' relation projections k·E_k[c], class-major.
         pub ke: &'a [f32],
+        /// This query's one-hot relation rows, class-major.
         pub onehot: &'a [f32],
         /// Key j's value is `v[j·stride ..][..dh]` (the projection rows from this head's v).
         pub v: &'a [f32],
+        /// Floats from one projection row to the next.
         pub stride: usize,
+        /// Keys (nodes) in the row.
         pub n: usize,
     }
 
@@ -767,7 +775,7 @@ mod avx512 {
                 self.kb.len() >= nb * dh * 16
                     && self.ke.len() >= r * npad
                     && self.onehot.len() >= r * npad
-                    && self.v.len() >= (n - 1) * self.stride + dh
+                    && self.v.len() >= n.saturating_sub(1) * self.stride + dh
                     && logits.len() >= npad
                     && dst.len() == dh,
                 "attention buffers do not match {n} keys × {dh} dims × {r} classes"
