@@ -4,8 +4,8 @@ mod net_common;
 
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
-    Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig, RigCondition,
-    RootLinks, weights,
+    BranchDropout, Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig,
+    RigCondition, RootLinks, weights,
 };
 use net_common::{max_abs_diff, random_model, random_rig, small_config};
 use rand::{Rng, SeedableRng};
@@ -287,7 +287,12 @@ fn padding_does_not_change_a_rows_output() {
 
 #[test]
 fn every_variable_gets_a_gradient() {
-    every_variable_gets_a_gradient_with(small_config());
+    every_variable_gets_a_gradient_with(small_config(), None);
+}
+
+#[test]
+fn every_variable_gets_a_gradient_through_branch_dropout() {
+    every_variable_gets_a_gradient_with(small_config(), Some(0.3));
 }
 
 #[test]
@@ -296,10 +301,11 @@ fn every_variable_gets_a_gradient_with_the_bone_input() {
         bone_input_scale: 0.12,
         ..small_config()
     };
-    every_variable_gets_a_gradient_with(cfg);
+    every_variable_gets_a_gradient_with(cfg, None);
 }
 
-fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig) {
+/// With `dropout`, the loss goes through [`Denoiser::forward_train`] with masks of that rate.
+fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {
     let (model, varmap) = random_model(&cfg, 21);
     let ca = random_rig(6, cfg.feature_dim, 22);
     let cb = random_rig(10, cfg.feature_dim, 23);
@@ -309,7 +315,15 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig) {
     let rows = [&a, &b];
     let (x, t) = batch(&rows, 10, 24);
     let (target, _) = batch(&rows, 10, 25);
-    let y = model.forward(&rows, &x, &t).unwrap();
+    let y = match dropout {
+        Some(p) => {
+            let mut rng = ChaCha8Rng::seed_from_u64(26);
+            let m = BranchDropout::draw(p, cfg.layers, 2 * 10, cfg.d_model, &mut rng, &Device::Cpu)
+                .unwrap();
+            model.forward_train(&rows, &x, &t, &m).unwrap()
+        }
+        None => model.forward(&rows, &x, &t).unwrap(),
+    };
     let loss = (y - target).unwrap().sqr().unwrap().mean_all().unwrap();
     let grads = loss.backward().unwrap();
     let data = varmap.data().lock().unwrap();
@@ -335,6 +349,68 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig) {
     }
     missing.sort();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
+}
+
+#[test]
+fn branch_dropout_off_is_the_plain_forward_and_on_changes_it() {
+    let cfg = small_config();
+    let (model, _varmap) = random_model(&cfg, 41);
+    let a = model.prepare(&random_rig(7, cfg.feature_dim, 42)).unwrap();
+    let b = model.prepare(&random_rig(4, cfg.feature_dim, 43)).unwrap();
+    let rows = [&a, &b];
+    let (x, t) = batch(&rows, 7, 44);
+    let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
+    let plain = flat(
+        model
+            .forward_with(&rows, &x, &t, Ops::Differentiable)
+            .unwrap(),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(45);
+    let dev = Device::Cpu;
+    let off = BranchDropout::draw(0.0, cfg.layers, 14, cfg.d_model, &mut rng, &dev).unwrap();
+    let y_off = flat(model.forward_train(&rows, &x, &t, &off).unwrap());
+    assert_eq!(plain, y_off, "p = 0 must leave the forward unchanged");
+    let on = BranchDropout::draw(0.5, cfg.layers, 14, cfg.d_model, &mut rng, &dev).unwrap();
+    let y_on = flat(model.forward_train(&rows, &x, &t, &on).unwrap());
+    assert!(max_abs_diff(&plain, &y_on) > 1e-3, "dropout had no effect");
+    // Padding stays exactly zero under dropout too (row b has 4 of 7 nodes).
+    assert!(y_on[(7 + 4) * 3..].iter().all(|&v| v == 0.0));
+}
+
+#[test]
+fn branch_dropout_rejects_bad_rates_and_masks_of_the_wrong_shape() {
+    let cfg = small_config();
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(51);
+    for p in [-0.1, 0.9, f32::NAN] {
+        let e = BranchDropout::draw(p, cfg.layers, 4, cfg.d_model, &mut rng, &dev).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                NetError::Input {
+                    field: "branch_dropout",
+                    ..
+                }
+            ),
+            "{p}: {e}"
+        );
+    }
+    let (model, _varmap) = random_model(&cfg, 52);
+    let a = model.prepare(&random_rig(5, cfg.feature_dim, 53)).unwrap();
+    let (x, t) = batch(&[&a], 5, 54);
+    // Drawn for 6 tokens, used on 5.
+    let m = BranchDropout::draw(0.1, cfg.layers, 6, cfg.d_model, &mut rng, &dev).unwrap();
+    let e = model.forward_train(&[&a], &x, &t, &m).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            NetError::Input {
+                field: "branch_dropout",
+                ..
+            }
+        ),
+        "{e}"
+    );
 }
 
 #[test]

@@ -138,6 +138,10 @@ struct Args {
     /// With `--names`: probability per row of dropping the names, so unnamed rigs work too.
     #[arg(long, default_value_t = 0.3)]
     name_dropout: f32,
+    /// Probability of zeroing each value of every layer's attention and FFN branch output
+    /// before the residual add (inverted dropout; 0 turns it off).
+    #[arg(long, default_value_t = 0.0)]
+    branch_dropout: f32,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -181,6 +185,7 @@ fn main() -> anyhow::Result<()> {
         ("--fall-side", args.fall_side.unwrap_or(0.5)),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
+        ("--branch-dropout", args.branch_dropout),
     ] {
         anyhow::ensure!(
             (0.0..=1.0).contains(&p),
@@ -261,6 +266,7 @@ fn main() -> anyhow::Result<()> {
         feature_dropout: args.feature_dropout,
         name_features: args.names,
         name_dropout: args.name_dropout,
+        branch_dropout: args.branch_dropout,
         ..TrainConfig::default()
     };
     cfg.model.feature_dim = models::features::model_feature_dim(args.names);

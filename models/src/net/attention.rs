@@ -86,7 +86,10 @@ impl Block {
 
     /// `h`: `[B·J, d]`. `key_mask`: `[B, 1, 1, J]` additive (0 or a large negative), present
     /// only when some row is padded. `eye`: `[H, 1, H, 1]` identity used to build the
-    /// block-diagonal relation projections.
+    /// block-diagonal relation projections. `drop`: training only, the `[B·J, d]` masks that
+    /// scale the attention and FFN branches before they join the residual stream
+    /// ([`super::BranchDropout`]).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
         h: &Tensor,
@@ -95,6 +98,7 @@ impl Block {
         key_mask: Option<&Tensor>,
         eye: &Tensor,
         ops: Ops,
+        drop: Option<[&Tensor; 2]>,
     ) -> Result<Tensor, NetError> {
         let Dims {
             batch: b,
@@ -140,13 +144,17 @@ impl Block {
         }
         let p = softmax(&logits, ops)?;
         let o = p.matmul(&v)?.transpose(1, 2)?.reshape((b * j, d))?;
-        let h = (h + self.out.forward(&o)?)?;
+        let branch = |x: Tensor, k: usize| match drop {
+            Some(masks) => x.mul(masks[k]),
+            None => Ok(x),
+        };
+        let h = (h + branch(self.out.forward(&o)?, 0)?)?;
 
         let a2 = self.ln2.forward(&h, ops)?;
         let f = self
             .ff2
             .forward(&fast::gelu_differentiable(&self.ff1.forward(&a2)?)?)?;
-        Ok((h + f)?)
+        Ok((h + branch(f, 1)?)?)
     }
 }
 

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use super::NetError;
 use super::attention::{Block, Dims, RelTables};
 use super::config::DenoiserConfig;
+use super::dropout::BranchDropout;
 use super::fast::{self, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops};
 use super::relations::RigCondition;
@@ -352,6 +353,29 @@ impl Denoiser {
         t: &Tensor,
         ops: Ops,
     ) -> Result<Tensor, NetError> {
+        self.forward_inner(rows, x_t, t, ops, None)
+    }
+
+    /// The training forward: [`Ops::Differentiable`], with each layer's attention and FFN
+    /// branch scaled by `drop`'s masks (drawn for `[B·Jmax, d]`).
+    pub fn forward_train(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+        drop: &BranchDropout,
+    ) -> Result<Tensor, NetError> {
+        self.forward_inner(rows, x_t, t, Ops::Differentiable, Some(drop))
+    }
+
+    fn forward_inner(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+        ops: Ops,
+        drop: Option<&BranchDropout>,
+    ) -> Result<Tensor, NetError> {
         let (b, jmax) = self.check_inputs(rows, x_t, t)?;
         // Inside a shard fast::threads() is 1, so this splits once.
         let threads = fast::threads();
@@ -443,8 +467,18 @@ impl Denoiser {
         let f = match ops {
             Ops::Differentiable => {
                 let tables = relation_tables(rows, &runs, jmax)?;
-                for layer in &self.layers {
-                    h = layer.forward(&h, dims, &tables, key_mask.as_ref(), &self.eye, ops)?;
+                let nl = self.layers.len();
+                for (l, layer) in self.layers.iter().enumerate() {
+                    let masks = drop.map(|m| m.layer(l, nl, b * jmax, d)).transpose()?;
+                    h = layer.forward(
+                        &h,
+                        dims,
+                        &tables,
+                        key_mask.as_ref(),
+                        &self.eye,
+                        ops,
+                        masks,
+                    )?;
                 }
                 let h = self.final_ln.forward(&h, ops)?;
                 let g = fast::gelu_differentiable(&self.head1.forward(&h)?)?;

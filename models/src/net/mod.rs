@@ -16,6 +16,7 @@
 pub mod attention;
 pub mod config;
 pub mod denoiser;
+pub mod dropout;
 mod fast;
 pub mod init;
 pub mod layers;
@@ -24,6 +25,7 @@ pub mod weights;
 
 pub use config::{DenoiserConfig, MAX_NODES, ModelMeta, RootLinks};
 pub use denoiser::{Denoiser, PreparedRig};
+pub use dropout::BranchDropout;
 pub use layers::Ops;
 pub use relations::{EdgeType, RigCondition};
 pub use weights::{LoadedModel, ModelCard};

@@ -25,7 +25,7 @@ use crate::data::augment::{AugmentOptions, Sample, augment};
 use crate::data::builder::{Dataset, RigRecord};
 use crate::data::split::Split;
 use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
-use crate::net::{Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
+use crate::net::{BranchDropout, Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
 
 /// Errors of the trainer.
 #[derive(Debug, thiserror::Error)]
@@ -102,6 +102,10 @@ pub struct TrainConfig {
     /// run: an auto-rig, or names in no known vocabulary). Older checkpoints load as 0.
     #[serde(default)]
     pub name_dropout: f32,
+    /// Probability per value of dropping the attention and FFN branch outputs of every
+    /// layer ([`crate::net::BranchDropout`]). Older checkpoints load as 0 (off).
+    #[serde(default)]
+    pub branch_dropout: f32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -134,6 +138,7 @@ impl Default for TrainConfig {
             low_t_levels: default_low_t_levels(),
             name_features: false,
             name_dropout: 0.0,
+            branch_dropout: 0.0,
             augment: AugmentOptions::default(),
         }
     }
@@ -503,7 +508,7 @@ impl Trainer {
 
     /// The weighted x0 loss of a batch (EDM weighting 1/c_out², capped at
     /// [`TrainConfig::weight_cap`]).
-    fn loss(&self, batch: &Batch) -> Result<Tensor, TrainError> {
+    fn loss(&self, batch: &Batch, drop: Option<&BranchDropout>) -> Result<Tensor, TrainError> {
         let prepared = batch
             .conds
             .iter()
@@ -526,7 +531,10 @@ impl Trainer {
         }
         let col = |v: Vec<f32>| Tensor::from_vec(v, (ts.len(), 1, 1), &self.device);
         let x_t = (batch.x0.broadcast_mul(&col(sa)?)? + batch.noise.broadcast_mul(&col(sb)?)?)?;
-        let pred = self.model.forward(&refs, &x_t, &batch.t)?;
+        let pred = match drop {
+            Some(m) => self.model.forward_train(&refs, &x_t, &batch.t, m)?,
+            None => self.model.forward(&refs, &x_t, &batch.t)?,
+        };
         let err = ((&pred - &batch.x0)?.sqr()? * &batch.mask)?;
         let per_row = err.sum((1, 2))?;
         let weighted = (per_row * Tensor::from_vec(w, ts.len(), &self.device)?)?;
@@ -544,7 +552,22 @@ impl Trainer {
         let step = self.opt.step;
         let mut rng = step_rng(self.cfg.seed, step);
         let batch = self.draw(&mut rng)?;
-        let loss = self.loss(&batch)?;
+        // Drawn after the batch, and only when on, so runs without it keep their streams.
+        let drop = if self.cfg.branch_dropout > 0.0 {
+            let (b, jmax, _) = batch.x0.dims3()?;
+            let m = &self.cfg.model;
+            Some(BranchDropout::draw(
+                self.cfg.branch_dropout,
+                m.layers,
+                b * jmax,
+                m.d_model,
+                &mut rng,
+                &self.device,
+            )?)
+        } else {
+            None
+        };
+        let loss = self.loss(&batch, drop.as_ref())?;
         let grads = loss.backward()?;
         let stats = self.opt.step(&grads)?;
         self.ema.update(step)?;
@@ -572,7 +595,7 @@ impl Trainer {
                 .map(|i| levels[(i + k) % levels.len()])
                 .collect();
             let batch = self.assemble(rows, t, &mut rng)?;
-            total += self.loss(&batch)?.to_scalar::<f32>()?;
+            total += self.loss(&batch, None)?.to_scalar::<f32>()?;
             n += 1;
         }
         Ok(Some(total / n as f32))
