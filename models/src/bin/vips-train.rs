@@ -193,6 +193,12 @@ fn main() -> anyhow::Result<()> {
         );
     }
     anyhow::ensure!(
+        args.branch_dropout <= models::net::dropout::MAX_BRANCH_DROPOUT,
+        "--branch-dropout {} is above the largest accepted rate, {}",
+        args.branch_dropout,
+        models::net::dropout::MAX_BRANCH_DROPOUT
+    );
+    anyhow::ensure!(
         args.weight_cap.is_finite() && args.weight_cap >= 1.0,
         "--weight-cap {} must be a finite number ≥ 1",
         args.weight_cap
