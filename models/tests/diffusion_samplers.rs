@@ -632,3 +632,76 @@ fn guided_batches_are_sliced_without_changing_results() {
         assert!(d < 1e-4, "row {row}: sliced batch vs alone differ by {d}");
     }
 }
+
+#[test]
+fn self_conditioning_carries_each_estimate_to_the_next_move() {
+    let cfg = models::net::DenoiserConfig {
+        self_condition: true,
+        ..small_config()
+    };
+    let (mut m, varmap) = net_common::random_model(&cfg, 31);
+    m.set_ops(models::net::Ops::Fused);
+    let (r1, r2) = (rig(&m, 10, 32), rig(&m, 6, 33));
+    let s = m.schedule().clone();
+    let ddim = Sampler::Ddim { steps: 9, eta: 1.0 };
+    let specs = [
+        (r1.clone(), JobKind::Sample(Sampler::Ddpm), 2),
+        (r2.clone(), JobKind::Sample(ddim), 3),
+        (
+            r1.clone(),
+            JobKind::Guided {
+                sampler: ddim,
+                guidance: handles(),
+            },
+            2,
+        ),
+    ];
+    let job = |k: usize| {
+        let (r, kind, rows) = &specs[k];
+        let spec = JobSpec {
+            kind: kind.clone(),
+            rows: *rows,
+            seed: 40 + k as u64,
+            start: None,
+        };
+        Job::new(r.clone(), spec, &s).unwrap()
+    };
+    let alone = |m: &Denoiser, k: usize| {
+        let mut j = job(k);
+        diffusion::run_to_completion(m, &mut [&mut j]).unwrap();
+        j.into_output().unwrap()
+    };
+    let first: Vec<Vec<f32>> = (0..specs.len()).map(|k| alone(&m, k)).collect();
+    assert!(first.iter().flatten().all(|v| v.is_finite()));
+    assert_eq!(first[1], alone(&m, 1), "same seed → bit-identical");
+
+    // Batched with jobs that start late (so some rows have an estimate and some none yet),
+    // every job gets what it gets alone.
+    let mut together: Vec<Job> = (0..specs.len()).map(job).collect();
+    let mut steps = 0;
+    while together.iter().any(|j| !j.is_done()) {
+        let mut refs: Vec<&mut Job> = together
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| *i == 0 || steps >= 4 * i)
+            .map(|(_, j)| j)
+            .collect();
+        step_jobs(&m, &s, &mut refs).unwrap();
+        steps += 1;
+    }
+    for (k, j) in together.iter().enumerate() {
+        let d = max_abs_diff(j.output().unwrap(), &first[k]);
+        assert!(d < 1e-4, "job {k}: batched vs alone differ by {d}");
+    }
+
+    // The estimate is read: with the input's weight zeroed, every job's samples change.
+    {
+        let data = varmap.data().lock().unwrap();
+        let w = data.get("in_sc.weight").expect("in_sc.weight");
+        w.set(&w.zeros_like().unwrap()).unwrap();
+    }
+    for (k, before) in first.iter().enumerate() {
+        let d = max_abs_diff(&alone(&m, k), before);
+        assert!(d > 1e-3, "job {k}: the estimate had no effect ({d})");
+    }
+}

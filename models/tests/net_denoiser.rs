@@ -304,7 +304,17 @@ fn every_variable_gets_a_gradient_with_the_bone_input() {
     every_variable_gets_a_gradient_with(cfg, None);
 }
 
-/// With `dropout`, the loss goes through [`Denoiser::forward_train`] with masks of that rate.
+#[test]
+fn every_variable_gets_a_gradient_with_self_conditioning() {
+    let cfg = DenoiserConfig {
+        self_condition: true,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
+/// The loss goes through [`Denoiser::forward_train`]: with `dropout`, with masks of that
+/// rate; with a self-conditioning config, with a random previous estimate.
 fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {
     let (model, varmap) = random_model(&cfg, 21);
     let ca = random_rig(6, cfg.feature_dim, 22);
@@ -315,15 +325,15 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>
     let rows = [&a, &b];
     let (x, t) = batch(&rows, 10, 24);
     let (target, _) = batch(&rows, 10, 25);
-    let y = match dropout {
-        Some(p) => {
-            let mut rng = ChaCha8Rng::seed_from_u64(26);
-            let m = BranchDropout::draw(p, cfg.layers, 2 * 10, cfg.d_model, &mut rng, &Device::Cpu)
-                .unwrap();
-            model.forward_train(&rows, &x, &t, &m).unwrap()
-        }
-        None => model.forward(&rows, &x, &t).unwrap(),
-    };
+    let (prev, _) = batch(&rows, 10, 27);
+    let prev = cfg.self_condition.then_some(&prev);
+    let drop = dropout.map(|p| {
+        let mut rng = ChaCha8Rng::seed_from_u64(26);
+        BranchDropout::draw(p, cfg.layers, 2 * 10, cfg.d_model, &mut rng, &Device::Cpu).unwrap()
+    });
+    let y = model
+        .forward_train(&rows, &x, &t, prev, drop.as_ref())
+        .unwrap();
     let loss = (y - target).unwrap().sqr().unwrap().mean_all().unwrap();
     let grads = loss.backward().unwrap();
     let data = varmap.data().lock().unwrap();
@@ -368,10 +378,14 @@ fn branch_dropout_off_is_the_plain_forward_and_on_changes_it() {
     let mut rng = ChaCha8Rng::seed_from_u64(45);
     let dev = Device::Cpu;
     let off = BranchDropout::draw(0.0, cfg.layers, 14, cfg.d_model, &mut rng, &dev).unwrap();
-    let y_off = flat(model.forward_train(&rows, &x, &t, &off).unwrap());
+    let y_off = flat(
+        model
+            .forward_train(&rows, &x, &t, None, Some(&off))
+            .unwrap(),
+    );
     assert_eq!(plain, y_off, "p = 0 must leave the forward unchanged");
     let on = BranchDropout::draw(0.5, cfg.layers, 14, cfg.d_model, &mut rng, &dev).unwrap();
-    let y_on = flat(model.forward_train(&rows, &x, &t, &on).unwrap());
+    let y_on = flat(model.forward_train(&rows, &x, &t, None, Some(&on)).unwrap());
     assert!(max_abs_diff(&plain, &y_on) > 1e-3, "dropout had no effect");
     // Padding stays exactly zero under dropout too (row b has 4 of 7 nodes).
     assert!(y_on[(7 + 4) * 3..].iter().all(|&v| v == 0.0));
@@ -400,7 +414,9 @@ fn branch_dropout_rejects_bad_rates_and_masks_of_the_wrong_shape() {
     let (x, t) = batch(&[&a], 5, 54);
     // Drawn for 6 tokens, used on 5.
     let m = BranchDropout::draw(0.1, cfg.layers, 6, cfg.d_model, &mut rng, &dev).unwrap();
-    let e = model.forward_train(&[&a], &x, &t, &m).unwrap_err();
+    let e = model
+        .forward_train(&[&a], &x, &t, None, Some(&m))
+        .unwrap_err();
     assert!(
         matches!(
             e,
@@ -411,6 +427,71 @@ fn branch_dropout_rejects_bad_rates_and_masks_of_the_wrong_shape() {
         ),
         "{e}"
     );
+}
+
+#[test]
+fn self_conditioning_reads_the_previous_estimate_and_checks_it() {
+    let cfg = DenoiserConfig {
+        self_condition: true,
+        ..small_config()
+    };
+    let (model, _varmap) = random_model(&cfg, 61);
+    let a = model.prepare(&random_rig(7, cfg.feature_dim, 62)).unwrap();
+    let b = model.prepare(&random_rig(4, cfg.feature_dim, 63)).unwrap();
+    let rows = [&a, &b, &a];
+    let (x, t) = batch(&rows, 7, 64);
+    let (prev, _) = batch(&rows, 7, 65);
+    let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
+    let run = |p: Option<&Tensor>, ops| flat(model.forward_sc(&rows, &x, &t, p, ops).unwrap());
+    // No estimate is an all-zero one, and the plain forward is the no-estimate forward.
+    let zeros = prev.zeros_like().unwrap();
+    let none = run(None, Ops::Differentiable);
+    assert_eq!(none, run(Some(&zeros), Ops::Differentiable));
+    assert_eq!(
+        none,
+        flat(
+            model
+                .forward_with(&rows, &x, &t, Ops::Differentiable)
+                .unwrap()
+        )
+    );
+    // An estimate changes the prediction, identically under both ops and when sharded.
+    let with = run(Some(&prev), Ops::Differentiable);
+    assert!(
+        max_abs_diff(&none, &with) > 1e-3,
+        "the estimate had no effect"
+    );
+    let fused = run(Some(&prev), Ops::Fused);
+    assert!(
+        max_abs_diff(&with, &fused) < 1e-4,
+        "fused vs differentiable"
+    );
+    let serial =
+        models::net::single_threaded(|| model.forward_sc(&rows, &x, &t, Some(&prev), Ops::Fused))
+            .unwrap();
+    assert!(
+        max_abs_diff(&fused, &flat(serial)) < 1e-5,
+        "sharded vs serial"
+    );
+    // Padding stays exactly zero (row b has 4 of 7 nodes).
+    assert!(with[(7 + 4) * 3..2 * 7 * 3].iter().all(|&v| v == 0.0));
+
+    let is_prev = |e: NetError| matches!(e, NetError::Input { field: "prev", .. });
+    let short = prev.narrow(0, 0, 2).unwrap();
+    let e = model
+        .forward_sc(&rows, &x, &t, Some(&short), Ops::Fused)
+        .unwrap_err();
+    assert!(is_prev(e), "a short estimate is refused by name");
+    let plain_cfg = small_config();
+    let (plain, _vm) = random_model(&plain_cfg, 66);
+    let pa = plain
+        .prepare(&random_rig(7, plain_cfg.feature_dim, 67))
+        .unwrap();
+    let (px, pt) = batch(&[&pa], 7, 68);
+    let e = plain
+        .forward_sc(&[&pa], &px, &pt, Some(&px), Ops::Fused)
+        .unwrap_err();
+    assert!(is_prev(e), "a model without the input refuses an estimate");
 }
 
 #[test]

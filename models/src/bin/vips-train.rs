@@ -142,6 +142,10 @@ struct Args {
     /// before the residual add (inverted dropout; 0 turns it off).
     #[arg(long, default_value_t = 0.0)]
     branch_dropout: f32,
+    /// Self-conditioning: the network also reads the x̂0 its previous move predicted (half
+    /// the training steps run a first pass to make one).
+    #[arg(long)]
+    self_condition: bool,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -280,6 +284,7 @@ fn main() -> anyhow::Result<()> {
     cfg.model.layers = args.layers;
     cfg.model.heads = args.heads;
     cfg.model.ffn = args.ffn;
+    cfg.model.self_condition = args.self_condition;
     if args.bone_input {
         cfg.model.bone_input_scale = ds.sigma_p;
     }

@@ -104,8 +104,9 @@ pub struct Job {
     cursor: usize,
     rngs: Vec<ChaCha8Rng>,
     guidance: Option<Guidance>,
-    /// The network's x̂0 of the last move, kept only when the next move is guided on the
-    /// [`GradientPath::Input`] path, whose clip measures the unguided update with it.
+    /// The network's x̂0 of the last move (`rows × n × 3`), kept when the model reads it
+    /// (self-conditioning) or the next move is guided on the [`GradientPath::Input`] path,
+    /// whose clip measures the unguided update with it.
     last_x0: Option<Vec<f32>>,
 }
 
@@ -280,6 +281,7 @@ pub fn step_jobs(
             msg: "is not the schedule the model was built for".into(),
         });
     }
+    let self_cond = model.config().self_condition;
     let active: Vec<usize> = (0..jobs.len()).filter(|&i| !jobs[i].is_done()).collect();
     if active.is_empty() {
         return Ok(());
@@ -334,9 +336,9 @@ pub fn step_jobs(
         let first = row0;
         row0 += job.rows;
         job.cursor += 1;
-        // An input-path guided move measures its clip with this move's x̂0: keep it only
-        // when the next move is one.
-        if job.guides_at_input() && job.guided_now() {
+        // A self-conditioning model reads this move's x̂0 on the next, and an input-path
+        // guided move measures its clip with it: keep it only for those.
+        if self_cond || (job.guides_at_input() && job.guided_now()) {
             let mut kept = job.last_x0.take().unwrap_or_default();
             kept.clear();
             for r in 0..job.rows {
@@ -360,19 +362,27 @@ fn predict(
     inputs: &[&[f32]],
     ops: Ops,
 ) -> Result<(Vec<f32>, usize), DiffusionError> {
-    let (x, t, rows, jmax) = assemble(jobs, inputs)?;
+    let Batch {
+        x,
+        t,
+        rows,
+        jmax,
+        prev,
+    } = assemble(model, jobs, inputs)?;
     let per = (FORWARD_TOKENS / jmax).max(1);
     if rows.len() <= per {
-        let out = model.forward_with(&rows, &x, &t, ops)?;
+        let out = model.forward_sc(&rows, &x, &t, prev.as_ref(), ops)?;
         return Ok((out.flatten_all()?.to_vec1()?, jmax));
     }
     let mut all = Vec::with_capacity(rows.len() * jmax * 3);
     for start in (0..rows.len()).step_by(per) {
         let len = per.min(rows.len() - start);
-        let out = model.forward_with(
+        let prev = prev.as_ref().map(|p| p.narrow(0, start, len)).transpose()?;
+        let out = model.forward_sc(
             &rows[start..start + len],
             &x.narrow(0, start, len)?,
             &t.narrow(0, start, len)?,
+            prev.as_ref(),
             ops,
         )?;
         all.extend(out.flatten_all()?.to_vec1::<f32>()?);
@@ -380,9 +390,25 @@ fn predict(
     Ok((all, jmax))
 }
 
-type Batch<'a> = (Tensor, Tensor, Vec<&'a PreparedRig>, usize);
+/// The forward inputs of some jobs' rows, padded to the largest rig.
+struct Batch<'a> {
+    /// `[B, Jmax, 3]` states.
+    x: Tensor,
+    /// `[B]` model timesteps.
+    t: Tensor,
+    /// The rig of every row.
+    rows: Vec<&'a PreparedRig>,
+    jmax: usize,
+    /// `[B, Jmax, 3]` last x̂0 of every row (zeros where a job has none yet), for a
+    /// self-conditioning model once any job has one.
+    prev: Option<Tensor>,
+}
 
-fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, DiffusionError> {
+fn assemble<'a>(
+    model: &Denoiser,
+    jobs: &[&'a Job],
+    inputs: &[&[f32]],
+) -> Result<Batch<'a>, DiffusionError> {
     let device = jobs
         .first()
         .map(|j| j.rig.device())
@@ -390,6 +416,8 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
     let jmax = jobs.iter().map(|j| j.rig.len()).max().unwrap_or(1);
     let b: usize = jobs.iter().map(|j| j.rows).sum();
     let mut x = vec![0f32; b * jmax * 3];
+    let self_cond = model.config().self_condition && jobs.iter().any(|j| j.last_x0.is_some());
+    let mut prev = vec![0f32; if self_cond { b * jmax * 3 } else { 0 }];
     let mut t = Vec::with_capacity(b);
     let mut rows = Vec::with_capacity(b);
     let mut row = 0;
@@ -398,6 +426,9 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
         let (m, _) = job.current_move()?;
         for r in 0..job.rows {
             x[row * jmax * 3..][..n * 3].copy_from_slice(&input[r * n * 3..(r + 1) * n * 3]);
+            if let Some(last) = job.last_x0.as_ref().filter(|_| self_cond) {
+                prev[row * jmax * 3..][..n * 3].copy_from_slice(&last[r * n * 3..(r + 1) * n * 3]);
+            }
             t.push(m.model_t() as f32);
             rows.push(job.rig.as_ref());
             row += 1;
@@ -405,7 +436,16 @@ fn assemble<'a>(jobs: &[&'a Job], inputs: &[&[f32]]) -> Result<Batch<'a>, Diffus
     }
     let x = Tensor::from_vec(x, (b, jmax, 3), device)?;
     let t = Tensor::from_vec(t, b, device)?;
-    Ok((x, t, rows, jmax))
+    let prev = self_cond
+        .then(|| Tensor::from_vec(prev, (b, jmax, 3), device))
+        .transpose()?;
+    Ok(Batch {
+        x,
+        t,
+        rows,
+        jmax,
+        prev,
+    })
 }
 
 /// Token budget of one differentiable slice of a guided step. The backward keeps every
@@ -443,11 +483,12 @@ fn energy_gradient(
     rows: &[&PreparedRig],
     x: &Tensor,
     t: &Tensor,
+    prev: Option<&Tensor>,
     grow: &[GuidedRow],
     jmax: usize,
 ) -> Result<(Vec<f32>, Vec<f32>), DiffusionError> {
     let var = Var::from_tensor(x)?;
-    let x0 = model.forward_with(rows, var.as_tensor(), t, Ops::Differentiable)?;
+    let x0 = model.forward_sc(rows, var.as_tensor(), t, prev, Ops::Differentiable)?;
     let energy = batch_energy(&x0, grow, jmax, x.device())?;
     let grads = energy.backward()?;
     let grad: Vec<f32> = match grads.get(var.as_tensor()) {
@@ -470,7 +511,13 @@ fn network_estimates<'a>(
     gjobs: &[&Job],
 ) -> Result<Vec<Estimate<'a>>, DiffusionError> {
     let inputs: Vec<&[f32]> = gjobs.iter().map(|j| j.x.as_slice()).collect();
-    let (x, t, rows, jmax) = assemble(gjobs, &inputs)?;
+    let Batch {
+        x,
+        t,
+        rows,
+        jmax,
+        prev,
+    } = assemble(model, gjobs, &inputs)?;
     let mut grow = Vec::with_capacity(rows.len());
     for job in gjobs {
         let guidance = job.guided_spec()?;
@@ -486,9 +533,11 @@ fn network_estimates<'a>(
     for start in (0..rows.len()).step_by(per) {
         let len = per.min(rows.len() - start);
         let (xs, ts) = (x.narrow(0, start, len)?, t.narrow(0, start, len)?);
+        let ps = prev.as_ref().map(|p| p.narrow(0, start, len)).transpose()?;
         let (rs, gs) = (&rows[start..start + len], &grow[start..start + len]);
-        let (x0s, grads) =
-            crate::net::on_one_thread(|| energy_gradient(model, rs, &xs, &ts, gs, jmax))?;
+        let (x0s, grads) = crate::net::on_one_thread(|| {
+            energy_gradient(model, rs, &xs, &ts, ps.as_ref(), gs, jmax)
+        })?;
         x0.extend(x0s);
         grad.extend(grads);
     }

@@ -58,6 +58,12 @@ pub struct DenoiserConfig {
     /// saved before it existed).
     #[serde(default)]
     pub bone_input_scale: f32,
+    /// Self-conditioning (Chen et al. 2023, "Analog Bits"): every token also reads the x̂0
+    /// that the previous denoising move predicted for its node (zeros on the first move), so
+    /// each move refines the last estimate instead of starting over. Off in weights saved
+    /// before the option existed.
+    #[serde(default)]
+    pub self_condition: bool,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -107,6 +113,7 @@ impl Default for DenoiserConfig {
             ln_eps: default_ln_eps(),
             root_links: RootLinks::Separate,
             bone_input_scale: 0.0,
+            self_condition: false,
         }
     }
 }
@@ -201,7 +208,8 @@ impl DenoiserConfig {
             + 2 * j * d // attention · v
             + 2 * d * d // output projection
             + 2 * 2 * d * f; // FFN
-        let token = 2 * 3 * d + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
+        let sc = if self.self_condition { 2 * 3 * d } else { 0 };
+        let token = 2 * 3 * d + sc + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
         j * token + 2 * (2 * tf * d + d * d)
     }
 
@@ -221,6 +229,7 @@ impl DenoiserConfig {
         } else {
             0
         };
+        let sc = if self.self_condition { 3 * d + d } else { 0 };
         let time = (2 * self.time_freqs * d + d) + (d * d + d);
         let layer = 2 * (2 * d) // two layer norms
             + (d * 3 * d + 3 * d) // qkv
@@ -229,7 +238,7 @@ impl DenoiserConfig {
             + (d * self.ffn + self.ffn)
             + (self.ffn * d + d);
         let head = 2 * d + (d * d + d) + (d * 3 + 3);
-        input + features + bone + time + self.layers * layer + head
+        input + features + bone + sc + time + self.layers * layer + head
     }
 }
 

@@ -165,7 +165,11 @@ impl PreparedRig {
 /// With [`DenoiserConfig::bone_input_scale`] set, a linear map `in_bone` of each node's bone
 /// as the noisy pose has it (`Denoiser::bone_inputs`) is added to its token.
 ///
-/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `time1`, `time2`,
+/// With [`DenoiserConfig::self_condition`] on, a linear map `in_sc` of the previous move's
+/// x̂0 for the node ([`Denoiser::forward_sc`]; zeros when there is none) is added too.
+///
+/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `in_sc`,
+/// `time1`, `time2`,
 /// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`.
 #[derive(Clone, Debug)]
 pub struct Denoiser {
@@ -175,6 +179,8 @@ pub struct Denoiser {
     in_f: Option<Linear>,
     /// The bone input's embedding ([`BONE_INPUTS`] → d), when the config turns it on.
     in_bone: Option<Linear>,
+    /// The self-conditioning input's embedding (3 → d), when the config turns it on.
+    in_sc: Option<Linear>,
     time1: Linear,
     time2: Linear,
     layers: Vec<Block>,
@@ -212,6 +218,11 @@ impl Denoiser {
         } else {
             None
         };
+        let in_sc = if cfg.self_condition {
+            Some(Linear::new(vb.pp("in_sc"), 3, d)?)
+        } else {
+            None
+        };
         let layers = (0..cfg.layers)
             .map(|l| Block::new(vb.pp("layers").pp(l), d, cfg.ffn, r, cfg.ln_eps))
             .collect::<Result<Vec<_>, _>>()?;
@@ -228,6 +239,7 @@ impl Denoiser {
             in_p: Linear::new(vb.pp("in_p"), 3, d - half)?,
             in_f,
             in_bone,
+            in_sc,
             time1: Linear::new(vb.pp("time1"), 2 * cfg.time_freqs, d)?,
             time2: Linear::new(vb.pp("time2"), d, d)?,
             layers,
@@ -353,19 +365,36 @@ impl Denoiser {
         t: &Tensor,
         ops: Ops,
     ) -> Result<Tensor, NetError> {
-        self.forward_inner(rows, x_t, t, ops, None)
+        self.forward_inner(rows, x_t, t, None, ops, None)
     }
 
-    /// The training forward: [`Ops::Differentiable`], with each layer's attention and FFN
-    /// branch scaled by `drop`'s masks (drawn for `[B·Jmax, d]`).
+    /// [`Denoiser::forward_with`] for a self-conditioning model
+    /// ([`DenoiserConfig::self_condition`]): `prev` is the x̂0 that the previous move
+    /// predicted, `[B, Jmax, 3]` like `x_t`, or `None` (zeros) on a first move. A model
+    /// without the input refuses a `prev`.
+    pub fn forward_sc(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        t: &Tensor,
+        prev: Option<&Tensor>,
+        ops: Ops,
+    ) -> Result<Tensor, NetError> {
+        self.forward_inner(rows, x_t, t, prev, ops, None)
+    }
+
+    /// The training forward: [`Ops::Differentiable`], with the self-conditioning estimate
+    /// `prev` (as in [`Denoiser::forward_sc`]) and, when `drop` is given, each layer's
+    /// attention and FFN branch scaled by its masks (drawn for `[B·Jmax, d]`).
     pub fn forward_train(
         &self,
         rows: &[&PreparedRig],
         x_t: &Tensor,
         t: &Tensor,
-        drop: &BranchDropout,
+        prev: Option<&Tensor>,
+        drop: Option<&BranchDropout>,
     ) -> Result<Tensor, NetError> {
-        self.forward_inner(rows, x_t, t, Ops::Differentiable, Some(drop))
+        self.forward_inner(rows, x_t, t, prev, Ops::Differentiable, drop)
     }
 
     fn forward_inner(
@@ -373,22 +402,23 @@ impl Denoiser {
         rows: &[&PreparedRig],
         x_t: &Tensor,
         t: &Tensor,
+        prev: Option<&Tensor>,
         ops: Ops,
         drop: Option<&BranchDropout>,
     ) -> Result<Tensor, NetError> {
-        let (b, jmax) = self.check_inputs(rows, x_t, t)?;
+        let (b, jmax) = self.check_inputs(rows, x_t, t, prev)?;
         // Inside a shard fast::threads() is 1, so this splits once.
         let threads = fast::threads();
         if ops == Ops::Fused && threads > 1 {
             if b > 1 {
                 // A multiple of the thread count, so every core gets the same number of shards.
                 let rounds = (b * jmax).div_ceil(threads * shard_tokens());
-                return self.forward_sharded(rows, x_t, t, (rounds * threads).min(b));
+                return self.forward_sharded(rows, x_t, t, prev, (rounds * threads).min(b));
             }
             if jmax < shard_tokens() {
                 // One small pose: splitting its GEMMs across cores costs more in hand-offs
                 // than it saves (measured 2× slower than one thread at 50 nodes).
-                return fast::serial(|| self.forward_with(rows, x_t, t, ops));
+                return fast::serial(|| self.forward_sc(rows, x_t, t, prev, ops));
             }
         }
         let d = self.cfg.d_model;
@@ -448,6 +478,13 @@ impl Denoiser {
         if let Some(in_bone) = &self.in_bone {
             let inputs = self.bone_inputs(rows, x_t, inv_sqrt_ab, jmax)?;
             h = (h + in_bone.forward(&inputs)?)?;
+        }
+        if let Some(in_sc) = &self.in_sc {
+            let prev = match prev {
+                Some(p) => p.reshape((b * jmax, 3))?,
+                None => Tensor::zeros((b * jmax, 3), DType::F32, &self.device)?,
+            };
+            h = (h + in_sc.forward(&prev)?)?;
         }
 
         let dims = Dims {
@@ -586,6 +623,7 @@ impl Denoiser {
         rows: &[&PreparedRig],
         x_t: &Tensor,
         t: &Tensor,
+        prev: Option<&Tensor>,
         shards: usize,
     ) -> Result<Tensor, NetError> {
         let b = rows.len();
@@ -596,10 +634,12 @@ impl Denoiser {
             .par_iter()
             .map(|&(lo, hi)| {
                 fast::serial(|| {
-                    self.forward_with(
+                    let prev = prev.map(|p| p.narrow(0, lo, hi - lo)).transpose()?;
+                    self.forward_sc(
                         &rows[lo..hi],
                         &x_t.narrow(0, lo, hi - lo)?,
                         &t.narrow(0, lo, hi - lo)?,
+                        prev.as_ref(),
                         Ops::Fused,
                     )
                 })
@@ -614,6 +654,7 @@ impl Denoiser {
         rows: &[&PreparedRig],
         x_t: &Tensor,
         t: &Tensor,
+        prev: Option<&Tensor>,
     ) -> Result<(usize, usize), NetError> {
         let input = |field: &'static str, msg: String| NetError::Input { field, msg };
         if rows.is_empty() {
@@ -649,6 +690,25 @@ impl Denoiser {
                 "t",
                 format!("dtype {:?} is not f32 or u32", t.dtype()),
             ));
+        }
+        if let Some(p) = prev {
+            if self.in_sc.is_none() {
+                return Err(input(
+                    "prev",
+                    "the model has no self-conditioning input".into(),
+                ));
+            }
+            if p.dims() != x_t.dims() || p.dtype() != DType::F32 {
+                return Err(input(
+                    "prev",
+                    format!(
+                        "{:?} {:?} is not f32 of x_t's shape {:?}",
+                        p.dtype(),
+                        p.dims(),
+                        x_t.dims()
+                    ),
+                ));
+            }
         }
         Ok((b, jmax))
     }

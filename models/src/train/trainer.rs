@@ -225,6 +225,11 @@ struct Bones {
 /// dominate with unstable ratios.
 const BONE_FLOOR: f32 = 0.01;
 
+/// Share of the steps of a self-conditioning model ([`DenoiserConfig::self_condition`]) that
+/// train the refinement pass; the rest train the first pass, which sampling runs on its
+/// first move. One half, as in Chen et al. 2023.
+const SELF_CONDITION_RATE: f32 = 0.5;
+
 impl Bones {
     /// The bone-length constants of a batch: `rows` are (condition, x0 in σ_P units),
     /// `alpha_bars` the ᾱ_t of each row, `jmax` the padded node count.
@@ -508,7 +513,17 @@ impl Trainer {
 
     /// The weighted x0 loss of a batch (EDM weighting 1/c_out², capped at
     /// [`TrainConfig::weight_cap`]).
-    fn loss(&self, batch: &Batch, drop: Option<&BranchDropout>) -> Result<Tensor, TrainError> {
+    ///
+    /// With `self_cond`, the network first predicts x̂0 without an estimate, and the loss is
+    /// taken on a second forward that reads that prediction, detached (Chen et al. 2023):
+    /// the gradient trains the refinement, and the first pass learns from the other half of
+    /// the batches, where `self_cond` is false.
+    fn loss(
+        &self,
+        batch: &Batch,
+        drop: Option<&BranchDropout>,
+        self_cond: bool,
+    ) -> Result<Tensor, TrainError> {
         let prepared = batch
             .conds
             .iter()
@@ -531,10 +546,17 @@ impl Trainer {
         }
         let col = |v: Vec<f32>| Tensor::from_vec(v, (ts.len(), 1, 1), &self.device);
         let x_t = (batch.x0.broadcast_mul(&col(sa)?)? + batch.noise.broadcast_mul(&col(sb)?)?)?;
-        let pred = match drop {
-            Some(m) => self.model.forward_train(&refs, &x_t, &batch.t, m)?,
-            None => self.model.forward(&refs, &x_t, &batch.t)?,
+        let prev = if self_cond {
+            let first = self
+                .model
+                .forward_train(&refs, &x_t, &batch.t, None, None)?;
+            Some(first.detach())
+        } else {
+            None
         };
+        let pred = self
+            .model
+            .forward_train(&refs, &x_t, &batch.t, prev.as_ref(), drop)?;
         let err = ((&pred - &batch.x0)?.sqr()? * &batch.mask)?;
         let per_row = err.sum((1, 2))?;
         let weighted = (per_row * Tensor::from_vec(w, ts.len(), &self.device)?)?;
@@ -567,7 +589,9 @@ impl Trainer {
         } else {
             None
         };
-        let loss = self.loss(&batch, drop.as_ref())?;
+        // Drawn last, and only when on, for the same reason.
+        let self_cond = self.cfg.model.self_condition && rng.random::<f32>() < SELF_CONDITION_RATE;
+        let loss = self.loss(&batch, drop.as_ref(), self_cond)?;
         let grads = loss.backward()?;
         let stats = self.opt.step(&grads)?;
         self.ema.update(step)?;
@@ -595,7 +619,7 @@ impl Trainer {
                 .map(|i| levels[(i + k) % levels.len()])
                 .collect();
             let batch = self.assemble(rows, t, &mut rng)?;
-            total += self.loss(&batch, None)?.to_scalar::<f32>()?;
+            total += self.loss(&batch, None, false)?.to_scalar::<f32>()?;
             n += 1;
         }
         Ok(Some(total / n as f32))
