@@ -190,9 +190,9 @@ fn fused_and_differentiable_ops_agree() {
     let b = model.prepare(&random_rig(11, cfg.feature_dim, 9)).unwrap();
     for rows in [vec![&a, &a], vec![&a, &b, &b]] {
         let (x, t) = batch(&rows, 11, 10);
-        let f = model.forward_with(&rows, &x, &t, Ops::Fused).unwrap();
+        let f = model.forward_with(&rows, &x, &t, None, Ops::Fused).unwrap();
         let d = model
-            .forward_with(&rows, &x, &t, Ops::Differentiable)
+            .forward_with(&rows, &x, &t, None, Ops::Differentiable)
             .unwrap();
         let f: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
         let d: Vec<f32> = d.flatten_all().unwrap().to_vec1().unwrap();
@@ -212,9 +212,10 @@ fn sharded_forward_matches_the_single_threaded_one() {
     let rows = vec![&a, &b, &b, &a, &b];
     let (x, t) = batch(&rows, 11, 20);
     let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
-    let sharded = flat(model.forward_with(&rows, &x, &t, Ops::Fused).unwrap());
+    let sharded = flat(model.forward_with(&rows, &x, &t, None, Ops::Fused).unwrap());
     let serial = flat(
-        models::net::single_threaded(|| model.forward_with(&rows, &x, &t, Ops::Fused)).unwrap(),
+        models::net::single_threaded(|| model.forward_with(&rows, &x, &t, None, Ops::Fused))
+            .unwrap(),
     );
     assert!(
         sharded.iter().any(|v| v.abs() > 1e-3),
@@ -224,7 +225,11 @@ fn sharded_forward_matches_the_single_threaded_one() {
     assert!(diff < 1e-6, "sharded vs single-threaded differ by {diff}");
     // Row order is kept: row 1 alone gives row 1 of the batch.
     let (x1, t1) = (x.narrow(0, 1, 1).unwrap(), t.narrow(0, 1, 1).unwrap());
-    let one = flat(model.forward_with(&[&b], &x1, &t1, Ops::Fused).unwrap());
+    let one = flat(
+        model
+            .forward_with(&[&b], &x1, &t1, None, Ops::Fused)
+            .unwrap(),
+    );
     let per_row = 11 * 3;
     let diff = max_abs_diff(&one, &sharded[per_row..2 * per_row]);
     assert!(diff < 1e-5, "row 1 moved or changed by {diff}");
@@ -245,13 +250,15 @@ fn padding_does_not_change_a_rows_output() {
     let mut alone = Vec::new();
     for ops in [Ops::Differentiable, Ops::Fused] {
         let one: Vec<f32> = model
-            .forward_with(&[&small], &x1, &t1, ops)
+            .forward_with(&[&small], &x1, &t1, None, ops)
             .unwrap()
             .flatten_all()
             .unwrap()
             .to_vec1()
             .unwrap();
-        let both = model.forward_with(&[&small, &big], &x, &t, ops).unwrap();
+        let both = model
+            .forward_with(&[&small, &big], &x, &t, None, ops)
+            .unwrap();
         let mixed: Vec<f32> = both
             .i((0, ..7, ..))
             .unwrap()
@@ -372,7 +379,7 @@ fn branch_dropout_off_is_the_plain_forward_and_on_changes_it() {
     let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
     let plain = flat(
         model
-            .forward_with(&rows, &x, &t, Ops::Differentiable)
+            .forward_with(&rows, &x, &t, None, Ops::Differentiable)
             .unwrap(),
     );
     let mut rng = ChaCha8Rng::seed_from_u64(45);
@@ -442,19 +449,13 @@ fn self_conditioning_reads_the_previous_estimate_and_checks_it() {
     let (x, t) = batch(&rows, 7, 64);
     let (prev, _) = batch(&rows, 7, 65);
     let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
-    let run = |p: Option<&Tensor>, ops| flat(model.forward_sc(&rows, &x, &t, p, ops).unwrap());
+    let run = |p: Option<&Tensor>, ops| flat(model.forward_with(&rows, &x, &t, p, ops).unwrap());
     // No estimate is an all-zero one, and the plain forward is the no-estimate forward.
     let zeros = prev.zeros_like().unwrap();
     let none = run(None, Ops::Differentiable);
     assert_eq!(none, run(Some(&zeros), Ops::Differentiable));
-    assert_eq!(
-        none,
-        flat(
-            model
-                .forward_with(&rows, &x, &t, Ops::Differentiable)
-                .unwrap()
-        )
-    );
+    // (A VarMap-backed model's default ops are the differentiable ones.)
+    assert_eq!(none, flat(model.forward(&rows, &x, &t).unwrap()));
     // An estimate changes the prediction, identically under both ops and when sharded.
     let with = run(Some(&prev), Ops::Differentiable);
     assert!(
@@ -467,7 +468,7 @@ fn self_conditioning_reads_the_previous_estimate_and_checks_it() {
         "fused vs differentiable"
     );
     let serial =
-        models::net::single_threaded(|| model.forward_sc(&rows, &x, &t, Some(&prev), Ops::Fused))
+        models::net::single_threaded(|| model.forward_with(&rows, &x, &t, Some(&prev), Ops::Fused))
             .unwrap();
     assert!(
         max_abs_diff(&fused, &flat(serial)) < 1e-5,
@@ -479,7 +480,7 @@ fn self_conditioning_reads_the_previous_estimate_and_checks_it() {
     let is_prev = |e: NetError| matches!(e, NetError::Input { field: "prev", .. });
     let short = prev.narrow(0, 0, 2).unwrap();
     let e = model
-        .forward_sc(&rows, &x, &t, Some(&short), Ops::Fused)
+        .forward_with(&rows, &x, &t, Some(&short), Ops::Fused)
         .unwrap_err();
     assert!(is_prev(e), "a short estimate is refused by name");
     let plain_cfg = small_config();
@@ -489,7 +490,7 @@ fn self_conditioning_reads_the_previous_estimate_and_checks_it() {
         .unwrap();
     let (px, pt) = batch(&[&pa], 7, 68);
     let e = plain
-        .forward_sc(&[&pa], &px, &pt, Some(&px), Ops::Fused)
+        .forward_with(&[&pa], &px, &pt, Some(&px), Ops::Fused)
         .unwrap_err();
     assert!(is_prev(e), "a model without the input refuses an estimate");
 }
@@ -501,7 +502,7 @@ fn fused_ops_stop_gradients_which_is_why_training_must_not_use_them() {
     let (model, varmap) = random_model(&cfg, 31);
     let a = model.prepare(&random_rig(5, cfg.feature_dim, 32)).unwrap();
     let (x, t) = batch(&[&a], 5, 33);
-    let y = model.forward_with(&[&a], &x, &t, Ops::Fused).unwrap();
+    let y = model.forward_with(&[&a], &x, &t, None, Ops::Fused).unwrap();
     let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
     let data = varmap.data().lock().unwrap();
     let qkv = data.get("layers.0.qkv.weight").unwrap();
@@ -530,7 +531,7 @@ fn weights_round_trip_through_dir_and_bytes() {
     let run = |m: &Denoiser| -> Vec<f32> {
         let p = m.prepare(&cond).unwrap();
         let (x, t) = batch(&[&p], 8, 43);
-        m.forward_with(&[&p], &x, &t, Ops::Differentiable)
+        m.forward_with(&[&p], &x, &t, None, Ops::Differentiable)
             .unwrap()
             .flatten_all()
             .unwrap()

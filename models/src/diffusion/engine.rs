@@ -371,14 +371,14 @@ fn predict(
     } = assemble(model, jobs, inputs)?;
     let per = (FORWARD_TOKENS / jmax).max(1);
     if rows.len() <= per {
-        let out = model.forward_sc(&rows, &x, &t, prev.as_ref(), ops)?;
+        let out = model.forward_with(&rows, &x, &t, prev.as_ref(), ops)?;
         return Ok((out.flatten_all()?.to_vec1()?, jmax));
     }
     let mut all = Vec::with_capacity(rows.len() * jmax * 3);
     for start in (0..rows.len()).step_by(per) {
         let len = per.min(rows.len() - start);
         let prev = prev.as_ref().map(|p| p.narrow(0, start, len)).transpose()?;
-        let out = model.forward_sc(
+        let out = model.forward_with(
             &rows[start..start + len],
             &x.narrow(0, start, len)?,
             &t.narrow(0, start, len)?,
@@ -488,7 +488,7 @@ fn energy_gradient(
     jmax: usize,
 ) -> Result<(Vec<f32>, Vec<f32>), DiffusionError> {
     let var = Var::from_tensor(x)?;
-    let x0 = model.forward_sc(rows, var.as_tensor(), t, prev, Ops::Differentiable)?;
+    let x0 = model.forward_with(rows, var.as_tensor(), t, prev, Ops::Differentiable)?;
     let energy = batch_energy(&x0, grow, jmax, x.device())?;
     let grads = energy.backward()?;
     let grad: Vec<f32> = match grads.get(var.as_tensor()) {

@@ -166,7 +166,7 @@ impl PreparedRig {
 /// as the noisy pose has it (`Denoiser::bone_inputs`) is added to its token.
 ///
 /// With [`DenoiserConfig::self_condition`] on, a linear map `in_sc` of the previous move's
-/// x̂0 for the node ([`Denoiser::forward_sc`]; zeros when there is none) is added too.
+/// x̂0 for the node ([`Denoiser::forward_with`]; zeros when there is none) is added too.
 ///
 /// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `in_sc`,
 /// `time1`, `time2`,
@@ -354,25 +354,14 @@ impl Denoiser {
         x_t: &Tensor,
         t: &Tensor,
     ) -> Result<Tensor, NetError> {
-        self.forward_with(rows, x_t, t, self.ops)
+        self.forward_with(rows, x_t, t, None, self.ops)
     }
 
-    /// [`Denoiser::forward`] with an explicit [`Ops`] choice.
-    pub fn forward_with(
-        &self,
-        rows: &[&PreparedRig],
-        x_t: &Tensor,
-        t: &Tensor,
-        ops: Ops,
-    ) -> Result<Tensor, NetError> {
-        self.forward_inner(rows, x_t, t, None, ops, None)
-    }
-
-    /// [`Denoiser::forward_with`] for a self-conditioning model
-    /// ([`DenoiserConfig::self_condition`]): `prev` is the x̂0 that the previous move
+    /// [`Denoiser::forward`] with an explicit [`Ops`] choice and, for a self-conditioning
+    /// model ([`DenoiserConfig::self_condition`]), `prev`: the x̂0 that the previous move
     /// predicted, `[B, Jmax, 3]` like `x_t`, or `None` (zeros) on a first move. A model
     /// without the input refuses a `prev`.
-    pub fn forward_sc(
+    pub fn forward_with(
         &self,
         rows: &[&PreparedRig],
         x_t: &Tensor,
@@ -384,7 +373,7 @@ impl Denoiser {
     }
 
     /// The training forward: [`Ops::Differentiable`], with the self-conditioning estimate
-    /// `prev` (as in [`Denoiser::forward_sc`]) and, when `drop` is given, each layer's
+    /// `prev` (as in [`Denoiser::forward_with`]) and, when `drop` is given, each layer's
     /// attention and FFN branch scaled by its masks (drawn for `[B·Jmax, d]`).
     pub fn forward_train(
         &self,
@@ -418,7 +407,7 @@ impl Denoiser {
             if jmax < shard_tokens() {
                 // One small pose: splitting its GEMMs across cores costs more in hand-offs
                 // than it saves (measured 2× slower than one thread at 50 nodes).
-                return fast::serial(|| self.forward_sc(rows, x_t, t, prev, ops));
+                return fast::serial(|| self.forward_with(rows, x_t, t, prev, ops));
             }
         }
         let d = self.cfg.d_model;
@@ -635,7 +624,7 @@ impl Denoiser {
             .map(|&(lo, hi)| {
                 fast::serial(|| {
                     let prev = prev.map(|p| p.narrow(0, lo, hi - lo)).transpose()?;
-                    self.forward_sc(
+                    self.forward_with(
                         &rows[lo..hi],
                         &x_t.narrow(0, lo, hi - lo)?,
                         &t.narrow(0, lo, hi - lo)?,
