@@ -101,6 +101,11 @@ struct Args {
     /// (30°–120°, either way; the rest pose and features keep their facing).
     #[arg(long, default_value_t = 0.0)]
     turn: f32,
+    /// Probability per row of grafting a copy of one limb (a subtree of 2 to a third of the
+    /// nodes) onto its parent or an ancestor, posed as the limb is (the row loses its mesh
+    /// features)
+    #[arg(long, default_value_t = 0.0)]
+    graft: f32,
     /// The largest random yaw about +Y, in degrees: each row turns by a uniform angle in
     /// [−D, D]. 180 turns every row to any heading; 0 keeps the assets' own facing (glTF
     /// assets face +Z).
@@ -186,6 +191,7 @@ fn main() -> anyhow::Result<()> {
         ("--tilt", args.tilt),
         ("--fall", args.fall),
         ("--turn", args.turn),
+        ("--graft", args.graft),
         ("--fall-side", args.fall_side.unwrap_or(0.5)),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
@@ -311,6 +317,7 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.tilt_sigma = args.tilt_sigma;
     cfg.augment.fall = args.fall;
     cfg.augment.turn = args.turn;
+    cfg.augment.graft = args.graft;
     cfg.augment.fall_side = args.fall_side;
     cfg.augment.yaw = args.yaw_degrees > 0.0;
     // 180 maps to π exactly, so the full turn keeps its old random draws.

@@ -1,7 +1,8 @@
 //! Training augmentations on one (rig, frame) sample: a random yaw about +Y, AnyTop-style
 //! topology changes (drop some end effectors; insert a mid-joint into a single-child bone),
 //! and random limb proportions (every bone rescaled, rotations kept), done before features are
-//! computed so the skeleton descriptors follow the new skeleton.
+//! computed so the skeleton descriptors follow the new skeleton. Limb grafting, the largest
+//! topology change, has its own module ([`super::graft`]).
 
 use glam::{Quat, Vec3};
 use rand::Rng;
@@ -76,6 +77,10 @@ pub struct AugmentOptions {
     /// (an unseen dinosaur's attack turns it by 100°), which the small training yaw of the
     /// rest pose cannot teach, because it turns the character and its features together.
     pub turn: f32,
+    /// Probability that a sample gets a copy of one of its limbs grafted on
+    /// ([`super::graft::random_graft`]): a new topology that keeps a real clip's motion. The
+    /// sample loses its mesh features then, as with new proportions.
+    pub graft: f32,
 }
 
 impl Default for AugmentOptions {
@@ -93,6 +98,7 @@ impl Default for AugmentOptions {
             fall: 0.0,
             fall_side: None,
             turn: 0.0,
+            graft: 0.0,
         }
     }
 }
@@ -220,14 +226,25 @@ pub fn rescale_bones(sample: &mut Sample, scales: &[f32]) {
             pose[j] = pose[p] + (posed[j] - posed[p]) * scales[j];
         }
     }
-    let lift = Vec3::new(0.0, lowest_y(&sample.rest) - lowest_y(&rest), 0.0);
-    let (before, after) = (bbox_diagonal(&sample.rest), bbox_diagonal(&rest));
-    let k = if after > 1e-6 { before / after } else { 1.0 };
-    for j in 0..n {
-        let r = (rest[j] + lift) * k;
-        sample.offsets[j] = (pose[j] + lift) * k - r;
-        sample.rest[j] = r;
-    }
+    let before = sample.rest.clone();
+    renormalise(sample, &before, rest, pose);
+}
+
+/// Puts a changed skeleton back into the normalised frame of `before` (the rest positions it
+/// had): `rest` and `pose` (the new rest and posed positions, one per node) are shifted
+/// vertically so the lowest rest joint keeps its height (feet stay on the floor), then scaled
+/// about the origin so the rest joints' bounding-box diagonal is unchanged, and stored as the
+/// sample's rest and offsets.
+pub(crate) fn renormalise(sample: &mut Sample, before: &[Vec3], rest: Vec<Vec3>, pose: Vec<Vec3>) {
+    let lift = Vec3::new(0.0, lowest_y(before) - lowest_y(&rest), 0.0);
+    let (was, now) = (bbox_diagonal(before), bbox_diagonal(&rest));
+    let k = if now > 1e-6 { was / now } else { 1.0 };
+    sample.offsets = rest
+        .iter()
+        .zip(&pose)
+        .map(|(r, p)| (*p + lift) * k - (*r + lift) * k)
+        .collect();
+    sample.rest = rest.into_iter().map(|r| (r + lift) * k).collect();
 }
 
 /// Rotates the posed skeleton (rest + offsets) by `angle` radians about the horizontal axis at
@@ -389,6 +406,11 @@ pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -
             let c = candidates[rng.random_range(0..candidates.len())];
             insert_mid_joint(sample, c);
         }
+    }
+    // Guarded so that runs without grafts repeat their old random draws. Before the
+    // proportions, so a copied limb can get proportions of its own.
+    if opts.graft > 0.0 && rng.random::<f32>() < opts.graft {
+        super::graft::random_graft(sample, rng);
     }
     if rng.random::<f32>() < opts.proportions {
         let scales = proportion_scales(&sample.parents, opts.proportion_sigma, rng);

@@ -3,6 +3,7 @@
 
 pub mod augment;
 pub mod builder;
+pub mod graft;
 pub mod manifest;
 pub mod split;
 pub mod store;

@@ -297,7 +297,7 @@ fn invert(m: &Mat4, joint: usize) -> Result<Mat4, KinematicsError> {
 /// Weighted Kabsch fit by Horn's quaternion method: the rotation `q` maximising
 /// `Σ w · b · (q a)` over unit direction pairs `(a, b, w)`, with a tiny pull towards identity
 /// ([`KABSCH_REST_BIAS`]) that only breaks ties.
-fn kabsch(pairs: &[(Vec3, Vec3, f32)]) -> Quat {
+pub(crate) fn kabsch(pairs: &[(Vec3, Vec3, f32)]) -> Quat {
     let mut s = DMat3::ZERO;
     let mut total = 0.0f64;
     for (a, b, w) in pairs {
