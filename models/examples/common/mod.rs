@@ -18,6 +18,8 @@ pub fn dataset() -> anyhow::Result<Dataset> {
 }
 
 /// [`dataset`], and the model in `model_dir`, on the CPU.
+// Not every example loads a model (graft_check reads the data alone).
+#[allow(dead_code)]
 pub fn dataset_and_model(model_dir: &std::path::Path) -> anyhow::Result<(Dataset, LoadedModel)> {
     Ok((dataset()?, weights::load_dir(model_dir, &Device::Cpu)?))
 }

@@ -23,26 +23,64 @@ pub const MAX_GRAFTED_NODES: usize = 96;
 /// second body.
 const MAX_LIMB_SHARE: f32 = 0.34;
 
-/// The rotation that takes node `i`'s rest neighbourhood (its parent and children, except
-/// `skip`) onto its posed one: the bone-length-weighted Kabsch fit of the neighbour
-/// directions. With a single neighbour it is the shortest swing; with none, the identity.
+/// Sine of the smallest angle between two neighbour directions for [`local_rotation`] to take
+/// them as spanning a plane.
+const MIN_SPAN_SINE: f32 = 0.2;
+
+/// Vertical step (normalised units, the rest pose's diagonal being 1) below which a copy hangs
+/// straight from its attachment rather than from a new hip node.
+const HIP_MIN_STEP: f32 = 1e-3;
+
+/// The rotation that takes node `i`'s rest neighbourhood onto its posed one: the
+/// bone-length-weighted Kabsch fit of the directions from `i` to the nodes within r hops
+/// (nodes with `skip` set left out). r starts at 1 (the parent and children) and grows until
+/// the directions span a plane, since along a chain one direction leaves the twist about it
+/// free; with no usable neighbour at all it is the identity.
 pub fn local_rotation(
     rest: &[Vec3],
     posed: &[Vec3],
     parents: &[Option<usize>],
     i: usize,
-    skip: usize,
+    skip: &[bool],
 ) -> Quat {
-    let pairs: Vec<(Vec3, Vec3, f32)> = parents
-        .iter()
-        .enumerate()
-        .filter(|(j, p)| *j != skip && (**p == Some(i) || parents[i] == Some(*j)))
-        .filter_map(|(j, _)| {
-            let (a, b) = (rest[j] - rest[i], posed[j] - posed[i]);
-            let len = a.length();
-            (len > 1e-6 && b.length() > 1e-6).then(|| (a / len, b.normalize(), len))
-        })
-        .collect();
+    let n = parents.len();
+    let mut adjacent: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (j, p) in parents.iter().enumerate() {
+        if let Some(p) = p.filter(|&p| p < n) {
+            adjacent[p].push(j);
+            adjacent[j].push(p);
+        }
+    }
+    let mut seen = vec![false; n];
+    seen[i] = true;
+    let mut ring = vec![i];
+    let mut pairs: Vec<(Vec3, Vec3, f32)> = Vec::new();
+    while !ring.is_empty() {
+        let mut next = Vec::new();
+        for &u in &ring {
+            for &j in &adjacent[u] {
+                if seen[j] || skip.get(j).copied().unwrap_or(false) {
+                    continue;
+                }
+                seen[j] = true;
+                next.push(j);
+                let (a, b) = (rest[j] - rest[i], posed[j] - posed[i]);
+                let len = a.length();
+                if len > 1e-6 && b.length() > 1e-6 {
+                    pairs.push((a / len, b.normalize(), len));
+                }
+            }
+        }
+        let spans = pairs.iter().enumerate().any(|(k, (a, _, _))| {
+            pairs[k + 1..]
+                .iter()
+                .any(|(c, _, _)| a.cross(*c).length() > MIN_SPAN_SINE)
+        });
+        if spans {
+            break;
+        }
+        ring = next;
+    }
     kabsch(&pairs)
 }
 
@@ -59,18 +97,20 @@ fn subtree(parents: &[Option<usize>], root: usize) -> Vec<bool> {
 /// Appends a copy of the limb rooted at `limb` (the node and everything below it), hung from
 /// `attach` and turned by `angle` radians about the vertical.
 ///
-/// - **Rest:** copy node k sits at `rest[attach] + R·(rest[k] − rest[p])`, where p is the
-///   limb's parent and R the turn, so the copy has the limb's shape and bone lengths.
-/// - **Pose:** copy node k sits at `posed[attach] + Q_a·R·Q_p⁻¹·(posed[k] − posed[p])`, where
-///   Q_p and Q_a are the [`local_rotation`]s of p and `attach` (without the limb's own bone). The copy moves as the limb does
-///   relative to its parent's frame, carried by the frame it now hangs from, and keeps the
-///   limb's posed bone lengths.
+/// - **Rest:** copy node k sits at `rest[attach] + s + R·(rest[k] − rest[p])`, where p is the
+///   limb's parent, R the turn and s the vertical step from `attach`'s height to p's. So the
+///   copy has the limb's shape and bone lengths and reaches as low as the limb does (a copied
+///   leg stands on the floor). When s is not zero, a new node at `rest[attach] + s` (a hip)
+///   carries the copy, so every new bone keeps its length in the pose too.
+/// - **Pose:** copy node k sits at `posed[attach] + Q_a·s + Q_a·R·Q_p⁻¹·(posed[k] − posed[p])`,
+///   where Q_p and Q_a are the [`local_rotation`]s of p and `attach` (without the limb). The copy moves as the limb does relative to its parent's frame, carried by the
+///   frame it now hangs from, and keeps the limb's posed bone lengths.
 ///
-/// The copy takes the limb's name features; the mesh features no longer describe the
-/// skeleton, so the sample loses them. The result is put back into the normalised frame as in
-/// [`super::augment::rescale_bones`]. Returns whether it grafted: a root limb, an `attach`
-/// inside the limb, an index out of range or a result over [`MAX_GRAFTED_NODES`] leaves the
-/// sample untouched.
+/// The copy takes the limb's name features (the hip takes `attach`'s); the mesh features no
+/// longer describe the skeleton, so the sample loses them. The result is put back into the
+/// normalised frame as in [`super::augment::rescale_bones`]. Returns whether it grafted: a
+/// root limb, an `attach` inside the limb, an index out of range or a result over
+/// [`MAX_GRAFTED_NODES`] leaves the sample untouched.
 pub fn graft_limb(sample: &mut Sample, limb: usize, attach: usize, angle: f32) -> bool {
     let n = sample.rest.len();
     let Some(p) = sample.parents.get(limb).copied().flatten() else {
@@ -78,26 +118,35 @@ pub fn graft_limb(sample: &mut Sample, limb: usize, attach: usize, angle: f32) -
     };
     let inside = subtree(&sample.parents, limb);
     let members: Vec<usize> = (0..n).filter(|&k| inside[k]).collect();
-    if attach >= n || inside[attach] || n + members.len() > MAX_GRAFTED_NODES {
+    if attach >= n || inside[attach] || n + members.len() + 1 > MAX_GRAFTED_NODES {
         return false;
     }
     let rest_before = sample.rest.clone();
     let posed = sample.posed();
-    // The limb's own bone is left out of its parent's frame, or a bent limb would turn the
-    // frame it is measured in and its copy would not bend as it does.
-    let q_p = local_rotation(&sample.rest, &posed, &sample.parents, p, limb);
-    let q_a = local_rotation(&sample.rest, &posed, &sample.parents, attach, limb);
+    // The limb is left out of its parent's frame, or a bent limb would turn the frame it is
+    // measured in and its copy would not bend as it does.
+    let q_p = local_rotation(&sample.rest, &posed, &sample.parents, p, &inside);
+    let q_a = local_rotation(&sample.rest, &posed, &sample.parents, attach, &inside);
     let turn = Quat::from_rotation_y(angle);
     let carry = q_a * turn * q_p.inverse();
+    let step = Vec3::new(0.0, rest_before[p].y - rest_before[attach].y, 0.0);
     let mut rest = sample.rest.clone();
     let mut pose = posed;
+    let (base_rest, base_pose) = (rest_before[attach] + step, pose[attach] + q_a * step);
+    let mut hang = attach;
+    if step.length() > HIP_MIN_STEP {
+        hang = rest.len();
+        rest.push(base_rest);
+        pose.push(base_pose);
+        sample.parents.push(Some(attach));
+    }
     let mut copy_of = vec![usize::MAX; n];
     for &k in &members {
         copy_of[k] = rest.len();
-        rest.push(rest_before[attach] + turn * (rest_before[k] - rest_before[p]));
-        pose.push(pose[attach] + carry * (pose[k] - pose[p]));
+        rest.push(base_rest + turn * (rest_before[k] - rest_before[p]));
+        pose.push(base_pose + carry * (pose[k] - pose[p]));
         let parent = if k == limb {
-            attach
+            hang
         } else {
             // Inside the subtree, so its copy was pushed already.
             copy_of[sample.parents[k].expect("a subtree node below the limb has a parent")]
@@ -105,6 +154,9 @@ pub fn graft_limb(sample: &mut Sample, limb: usize, attach: usize, angle: f32) -
         sample.parents.push(Some(parent));
     }
     if let Some(names) = sample.names.as_mut() {
+        if hang != attach {
+            names.push(names[attach]);
+        }
         for &k in &members {
             names.push(names[k]);
         }
@@ -115,7 +167,7 @@ pub fn graft_limb(sample: &mut Sample, limb: usize, attach: usize, angle: f32) -
 }
 
 /// Grafts a random limb ([`graft_limb`]): a subtree of at least 2 and at most a third of the
-/// nodes, hung half the time from its own parent, turned 25°–60° to either side so it stands
+/// nodes (drawn in proportion to its size), hung half the time from its own parent, turned 25°–60° to either side so it stands
 /// apart from the original, and otherwise from an ancestor of that parent (a middle pair of
 /// legs, a tail on the hips), turned by up to 60°. Returns whether it grafted.
 pub fn random_graft(sample: &mut Sample, rng: &mut impl Rng) -> bool {
@@ -133,7 +185,18 @@ pub fn random_graft(sample: &mut Sample, rng: &mut impl Rng) -> bool {
     if limbs.is_empty() {
         return false;
     }
-    let limb = limbs[rng.random_range(0..limbs.len())];
+    // Drawn in proportion to its size, so whole legs and tails are picked more often than
+    // the short chains inside them (a knee and foot, a finger).
+    let total: usize = limbs.iter().map(|&l| size[l]).sum();
+    let mut pick = rng.random_range(0..total);
+    let mut limb = limbs[0];
+    for &l in &limbs {
+        if pick < size[l] {
+            limb = l;
+            break;
+        }
+        pick -= size[l];
+    }
     let parent = sample.parents[limb].expect("limbs have parents");
     let mut ancestors = Vec::new();
     let mut at = sample.parents[parent];
@@ -158,11 +221,12 @@ mod tests {
     use crate::features::NAME_DIM;
     use rand::SeedableRng;
 
-    /// A small quadruped: a spine 0–1–2 along Z, a leg of 2 bones under each end, and a tail.
+    /// A small quadruped: an arched spine 0–1–2 along Z, a leg of 2 bones under each end, and
+    /// a tail.
     fn quadruped() -> Sample {
         let rest = vec![
             Vec3::new(0.0, 1.0, 0.0),  // 0 hips (root)
-            Vec3::new(0.0, 1.0, 0.5),  // 1 spine
+            Vec3::new(0.0, 1.2, 0.5),  // 1 spine (arched)
             Vec3::new(0.0, 1.0, 1.0),  // 2 chest
             Vec3::new(0.2, 0.5, 1.0),  // 3 front knee
             Vec3::new(0.2, 0.0, 1.0),  // 4 front foot
@@ -201,7 +265,7 @@ mod tests {
             .enumerate()
             .map(|(i, r)| match i {
                 3 => *r + Vec3::new(0.0, 0.1, 0.3),
-                4 => Vec3::new(0.2, 0.4, 1.6),
+                4 => Vec3::new(0.2, 0.3, 1.7), // the foot bone keeps its length 0.5
                 _ => *r,
             })
             .collect();
@@ -223,10 +287,11 @@ mod tests {
 
     #[test]
     fn a_graft_at_rest_copies_the_limb_and_stays_at_rest() {
+        // On its own parent: the copy hangs straight from the chest, turned.
         let mut s = quadruped();
-        assert!(graft_limb(&mut s, 3, 1, 0.0));
+        assert!(graft_limb(&mut s, 3, 2, 0.6));
         assert_eq!(s.rest.len(), 11);
-        assert_eq!(&s.parents[9..], &[Some(1), Some(9)]);
+        assert_eq!(&s.parents[9..], &[Some(2), Some(9)]);
         assert!(
             s.parents
                 .iter()
@@ -241,46 +306,83 @@ mod tests {
         assert!(s.mesh.is_none(), "the mesh features no longer fit");
         let names = s.names.as_ref().unwrap();
         assert_eq!((names.len(), names[9][0], names[10][0]), (11, 3.0, 4.0));
-        // The copy hangs from the spine with the front leg's shape: the same bone lengths
-        // (nodes 9 and 10 against 3 and 4; the bone list skips the root) and the same offset
-        // from its attachment, both scaled alike by the renormalisation.
+        // The same bone lengths (nodes 9 and 10 against 3 and 4; the bone list skips the
+        // root), the foot on the floor beside the original one, not on it.
         let bones = bone_lengths(&s.rest, &s.parents);
         assert!((bones[8] - bones[2]).abs() < 1e-5, "{bones:?}");
         assert!((bones[9] - bones[3]).abs() < 1e-5, "{bones:?}");
-        let (copy, leg) = (s.rest[10] - s.rest[1], s.rest[4] - s.rest[2]);
+        assert!((s.rest[10].y - s.rest[4].y).abs() < 1e-6);
+        assert!(s.rest[10].distance(s.rest[4]) > 0.05);
+
+        // On an ancestor at another height (the arched spine): a hip node steps down to the
+        // chest's height, so the copied leg reaches the floor as the original does.
+        let mut s = quadruped();
+        assert!(graft_limb(&mut s, 3, 1, 0.0));
+        assert_eq!(s.rest.len(), 12);
+        assert_eq!(&s.parents[9..], &[Some(1), Some(9), Some(10)]);
+        assert!(
+            s.offsets.iter().all(|o| o.length() < 1e-6),
+            "{:?}",
+            s.offsets
+        );
+        assert!(
+            (s.rest[9].y - s.rest[2].y).abs() < 1e-6,
+            "the hip is at the chest's height"
+        );
+        assert!(
+            (s.rest[11].y - s.rest[4].y).abs() < 1e-6,
+            "the copied foot on the floor"
+        );
+        let (copy, leg) = (s.rest[11] - s.rest[9], s.rest[4] - s.rest[2]);
         assert!((copy - leg).length() < 1e-5, "{copy} vs {leg}");
+        assert_eq!(
+            s.names.as_ref().unwrap()[9][0],
+            1.0,
+            "the hip takes the spine's names"
+        );
     }
 
     #[test]
-    fn the_copy_keeps_the_limbs_posed_bones_and_turns_with_the_body() {
-        for turn in [0.0f32, 0.7, -1.9] {
-            let mut a = posed(turn);
-            assert!(graft_limb(&mut a, 3, 1, 0.5));
-            let p = a.posed();
-            let bones = bone_lengths(&p, &a.parents);
-            // Bones 9 (spine → copied knee) and 10 (copied knee → copied foot) match the
-            // front leg's posed bones 3 and 4 (indices in the bone list are node − 1).
-            assert!((bones[8] - bones[2]).abs() < 1e-5, "{bones:?}");
-            assert!((bones[9] - bones[3]).abs() < 1e-5, "{bones:?}");
-            // The same graft on the unturned pose, then turned: the copy rides on the body.
-            let mut b = posed(0.0);
-            assert!(graft_limb(&mut b, 3, 1, 0.5));
-            let q = Quat::from_rotation_y(turn);
-            let (pa, pb) = (a.posed(), b.posed());
-            for k in [9, 10] {
-                let (u, v) = (pa[k] - pa[0], q * (pb[k] - pb[0]));
-                assert!((u - v).length() < 1e-4, "turn {turn}: node {k} {u} vs {v}");
+    fn the_copy_keeps_its_bones_and_turns_with_the_body() {
+        for (attach, first) in [(2usize, 9usize), (1, 9)] {
+            for turn in [0.0f32, 0.7, -1.9] {
+                let mut a = posed(turn);
+                assert!(graft_limb(&mut a, 3, attach, 0.5));
+                let n = a.rest.len();
+                // Every new bone keeps its rest length in the pose (up to f32 rounding).
+                let (rest, pose) = (
+                    bone_lengths(&a.rest, &a.parents),
+                    bone_lengths(&a.posed(), &a.parents),
+                );
+                for b in first - 1..n - 1 {
+                    assert!(
+                        (rest[b] - pose[b]).abs() < 1e-5,
+                        "attach {attach}: bone {b}"
+                    );
+                }
+                // The same graft on the unturned pose, then turned: the copy rides on the body.
+                let mut b = posed(0.0);
+                assert!(graft_limb(&mut b, 3, attach, 0.5));
+                let q = Quat::from_rotation_y(turn);
+                let (pa, pb) = (a.posed(), b.posed());
+                for k in first..n {
+                    let (u, v) = (pa[k] - pa[0], q * (pb[k] - pb[0]));
+                    assert!((u - v).length() < 1e-4, "turn {turn}: node {k} {u} vs {v}");
+                }
             }
         }
     }
 
     #[test]
     fn the_copy_moves_its_own_way_with_the_limb() {
-        // The front leg is bent; its copy is bent the same way, not left at rest.
-        let mut s = posed(0.0);
-        assert!(graft_limb(&mut s, 3, 1, 0.0));
-        assert!(s.offsets[10].length() > 0.1, "{}", s.offsets[10]);
-        assert!((s.offsets[10] - s.offsets[4]).length() < 1e-4);
+        // The front leg is bent; its copy is bent the same way, not left at rest, whether it
+        // hangs from the chest or from a hip under the spine.
+        for (attach, foot) in [(2usize, 10usize), (1, 11)] {
+            let mut s = posed(0.0);
+            assert!(graft_limb(&mut s, 3, attach, 0.0));
+            assert!(s.offsets[foot].length() > 0.1, "{}", s.offsets[foot]);
+            assert!((s.offsets[foot] - s.offsets[4]).length() < 1e-4);
+        }
     }
 
     #[test]
@@ -302,7 +404,10 @@ mod tests {
             assert!(random_graft(&mut s, &mut rng));
             let n = s.rest.len();
             sizes.insert(n);
-            assert!(n > 9 && n <= 9 + 3, "a limb is 2–3 nodes here, got {n}");
+            assert!(
+                n > 9 && n <= 9 + 4,
+                "a limb of 2–3 nodes and maybe a hip, got {n}"
+            );
             assert_eq!((s.offsets.len(), s.parents.len()), (n, n));
             assert!(
                 s.parents
