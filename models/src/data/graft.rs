@@ -15,8 +15,8 @@ use rand::Rng;
 use super::augment::{Sample, renormalise};
 use crate::rig::kinematics::kabsch;
 
-/// Most nodes a grafted sample may have: the largest shared rigs have about 70, and a graft
-/// must not make a row so large that it dominates a padded batch.
+/// Most nodes a grafted sample may have: the largest shared rigs have 46 model nodes, and a
+/// graft must not make a row so large that it dominates a padded batch.
 pub const MAX_GRAFTED_NODES: usize = 96;
 
 /// Largest share of the skeleton a grafted limb may hold, so the copy is a limb and not a
@@ -103,8 +103,9 @@ fn subtree(parents: &[Option<usize>], root: usize) -> Vec<bool> {
 ///   leg stands on the floor). When s is not zero, a new node at `rest[attach] + s` (a hip)
 ///   carries the copy, so every new bone keeps its length in the pose too.
 /// - **Pose:** copy node k sits at `posed[attach] + Q_a·s + Q_a·R·Q_p⁻¹·(posed[k] − posed[p])`,
-///   where Q_p and Q_a are the [`local_rotation`]s of p and `attach` (without the limb). The copy moves as the limb does relative to its parent's frame, carried by the
-///   frame it now hangs from, and keeps the limb's posed bone lengths.
+///   where Q_p and Q_a are the [`local_rotation`]s of p and `attach` (without the limb). The
+///   copy moves as the limb does relative to its parent's frame, carried by the frame it now
+///   hangs from, and keeps the limb's posed bone lengths.
 ///
 /// The copy takes the limb's name features (the hip takes `attach`'s); the mesh features no
 /// longer describe the skeleton, so the sample loses them. The result is put back into the
@@ -167,9 +168,10 @@ pub fn graft_limb(sample: &mut Sample, limb: usize, attach: usize, angle: f32) -
 }
 
 /// Grafts a random limb ([`graft_limb`]): a subtree of at least 2 and at most a third of the
-/// nodes (drawn in proportion to its size), hung half the time from its own parent, turned 25°–60° to either side so it stands
-/// apart from the original, and otherwise from an ancestor of that parent (a middle pair of
-/// legs, a tail on the hips), turned by up to 60°. Returns whether it grafted.
+/// nodes (drawn in proportion to its size), hung half the time from its own parent, turned
+/// 25°–60° to either side so it stands apart from the original, and otherwise from an
+/// ancestor of that parent (a middle pair of legs, a tail on the hips), turned by up to 60°.
+/// Returns whether it grafted.
 pub fn random_graft(sample: &mut Sample, rng: &mut impl Rng) -> bool {
     let n = sample.rest.len();
     let mut size = vec![1usize; n];
