@@ -133,6 +133,10 @@ struct Args {
     /// How many of the lowest levels `--low-t-share` draws from.
     #[arg(long, default_value_t = 4)]
     low_t_levels: u32,
+    /// Shift of the training timestep draw towards high noise (SD3's form; 1 is uniform,
+    /// 2 puts the median level two thirds of the way up).
+    #[arg(long, default_value_t = 1.0)]
+    t_shift: f32,
     /// Give every node's token its bone as the noisy pose has it (length error and direction),
     /// so the network can see and undo the last noise level's bone stretch.
     #[arg(long)]
@@ -234,6 +238,11 @@ fn main() -> anyhow::Result<()> {
         args.low_t_levels
     );
     anyhow::ensure!(
+        args.t_shift.is_finite() && (0.1..=10.0).contains(&args.t_shift),
+        "--t-shift {} is not in [0.1, 10]",
+        args.t_shift
+    );
+    anyhow::ensure!(
         args.procedural <= 1000,
         "--procedural {} is more seeds than the 1000 allowed",
         args.procedural
@@ -313,6 +322,7 @@ fn main() -> anyhow::Result<()> {
     cfg.weight_cap = args.weight_cap;
     cfg.low_t_share = args.low_t_share;
     cfg.low_t_levels = args.low_t_levels;
+    cfg.t_shift = args.t_shift;
     cfg.augment.tilt = args.tilt;
     cfg.augment.tilt_sigma = args.tilt_sigma;
     cfg.augment.fall = args.fall;

@@ -93,6 +93,11 @@ pub struct TrainConfig {
     /// How many of the lowest levels [`TrainConfig::low_t_share`] draws from.
     #[serde(default = "default_low_t_levels")]
     pub low_t_levels: u32,
+    /// Shift of the training timestep draw towards high noise ([`shifted_level`]; 1 draws
+    /// uniformly). Whole-body moves (falls, turns) are decided at the high levels, where
+    /// the held-out rigs' samples stay near rest. Older checkpoints load as 1.
+    #[serde(default = "default_t_shift")]
+    pub t_shift: f32,
     /// Give the network each node's joint-name features ([`crate::features::names`]); the
     /// model's `feature_dim` must then be [`model_feature_dim`]`(true)`. Older checkpoints
     /// load as false.
@@ -136,6 +141,7 @@ impl Default for TrainConfig {
             weight_cap: default_weight_cap(),
             low_t_share: 0.0,
             low_t_levels: default_low_t_levels(),
+            t_shift: default_t_shift(),
             name_features: false,
             name_dropout: 0.0,
             branch_dropout: 0.0,
@@ -152,6 +158,22 @@ fn default_weight_cap() -> f32 {
 /// The default of [`TrainConfig::low_t_levels`].
 fn default_low_t_levels() -> u32 {
     4
+}
+
+/// The default of [`TrainConfig::t_shift`]: a uniform draw.
+fn default_t_shift() -> f32 {
+    1.0
+}
+
+/// The noise level, of `levels`, that a uniform `u` in [0, 1) maps to under a timestep
+/// shift (the SD3 form `s·u / (1 + (s − 1)·u)`): `shift` 1 keeps the uniform draw, and a
+/// shift above 1 moves mass to the high levels (at 2 the median level is two thirds of the
+/// way up; below 1, to the low ones).
+pub fn shifted_level(u: f32, shift: f32, levels: u32) -> u32 {
+    let u = u.clamp(0.0, 1.0);
+    let v = shift * u / (1.0 + (shift - 1.0) * u);
+    // The cast saturates, and the clamp keeps u = 1 (or rounding up) on the top level.
+    ((v * levels as f32) as u32).min(levels.saturating_sub(1))
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
@@ -459,6 +481,8 @@ impl Trainer {
                 // Guarded so that runs without the option draw the numbers they always drew.
                 if self.cfg.low_t_share > 0.0 && rng.random::<f32>() < self.cfg.low_t_share {
                     rng.random_range(0..low)
+                } else if self.cfg.t_shift != 1.0 {
+                    shifted_level(rng.random::<f32>(), self.cfg.t_shift, levels)
                 } else {
                     rng.random_range(0..levels)
                 }
@@ -776,6 +800,35 @@ fn progress_bar(done: u64, total: u64, width: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn timestep_shift_keeps_the_range_and_moves_mass_up() {
+        let levels = 100;
+        let draw = |shift: f32| -> Vec<u32> {
+            (0..1000)
+                .map(|i| shifted_level(i as f32 / 1000.0, shift, levels))
+                .collect()
+        };
+        // Shift 1 is the uniform draw: u maps to floor(u·T), so an even grid of u fills
+        // every level about equally (f32 rounding moves a u at a level's edge by one).
+        let mut counts = [0u32; 100];
+        for t in draw(1.0) {
+            counts[t as usize] += 1;
+        }
+        assert!(counts.iter().all(|&c| (9..=11).contains(&c)), "{counts:?}");
+        let mean = |v: &[u32]| v.iter().map(|&t| t as f64).sum::<f64>() / v.len() as f64;
+        let (up, down) = (draw(2.0), draw(0.5));
+        assert!(mean(&up) > 60.0, "shift 2 mean level {}", mean(&up));
+        assert!(mean(&down) < 40.0, "shift 0.5 mean level {}", mean(&down));
+        // Every level stays in range, the ends included.
+        for shift in [0.1, 0.5, 1.0, 2.0, 10.0] {
+            assert_eq!(shifted_level(0.0, shift, levels), 0);
+            assert_eq!(shifted_level(1.0, shift, levels), levels - 1);
+            assert_eq!(shifted_level(0.999_999, shift, levels), levels - 1);
+        }
+        // The shifted draw is monotone in u.
+        assert!(up.windows(2).all(|w| w[0] <= w[1]));
+    }
 
     /// A 3-node chain 0 → 1 → 2 along +Y with bones of 0.2, plus a 0.001 stub bone (node 3)
     /// that the term must skip.
