@@ -167,6 +167,11 @@ struct SampleArgs {
     /// DDIM η in [0, 1] (unset = the server default, tuned to its weights).
     #[arg(long)]
     eta: Option<f32>,
+    /// DDIM plan shift in [0.1, 10]: 1 spreads the steps evenly over the noise levels, below
+    /// 1 puts more of them near the clean end (unset = the server default, tuned to its
+    /// weights).
+    #[arg(long)]
+    plan_shift: Option<f32>,
     /// Bone-length guidance strength over the last steps, 0..=8 (0 = the plain sampler;
     /// unset = the server default).
     #[arg(long)]
@@ -525,7 +530,8 @@ fn service_info_json(i: &pb::ServiceInfo) -> serde_json::Value {
         "defaults": {"count": d.count, "sampler": pb::Sampler::try_from(d.sampler).map(|s| s.as_str_name()).unwrap_or("?"),
                      "ddim_steps": d.ddim_steps, "invert_steps": d.invert_steps, "edit_steps": d.edit_steps,
                      "edit_strength": d.edit_strength, "frames": d.frames, "chunk_size": d.chunk_size,
-                     "bone_guidance": d.bone_guidance, "ddim_eta": d.ddim_eta},
+                     "bone_guidance": d.bone_guidance, "ddim_eta": d.ddim_eta,
+                     "ddim_plan_shift": d.ddim_plan_shift},
     })
 }
 
@@ -574,6 +580,7 @@ pub async fn run(cli: Cli) -> Result<i32, CliError> {
                     output: output_options(&a.out),
                     chunk_size: 0,
                     bone_guidance: a.bone_guidance,
+                    plan_shift: a.plan_shift,
                 },
             )
             .await?;

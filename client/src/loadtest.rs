@@ -326,6 +326,7 @@ impl Templates {
                 output: None,
                 chunk_size: 0,
                 bone_guidance: s.bone_guidance,
+                plan_shift: None,
             },
             edit: pb::ProjectEditRequest {
                 rig: rig_id(&rig.rig_id),

@@ -33,7 +33,11 @@ fn main() -> anyhow::Result<()> {
     let (ds, loaded) = common::dataset_and_model(&model_dir)?;
     let (meta, model) = (&loaded.card.meta, &loaded.model);
     let sampler = match std::env::var("DDIM").ok().and_then(|v| v.parse().ok()) {
-        Some(steps) => Sampler::Ddim { steps, eta: 0.0 },
+        Some(steps) => Sampler::Ddim {
+            steps,
+            eta: 0.0,
+            shift: 1.0,
+        },
         None => Sampler::Ddpm,
     };
     let nc = configs.len() + 1;

@@ -43,7 +43,7 @@ fn sample(
         let rows = vec![rig; count];
         Ok(model.forward(&rows, x, t)?.flatten_all()?.to_vec1()?)
     };
-    for mv in ddim_moves(model.schedule(), steps, eta)? {
+    for mv in ddim_moves(model.schedule(), steps, eta, 1.0)? {
         let xt = Tensor::from_slice(&x, (count, n, 3), dev)?;
         let t = Tensor::full(mv.model_t() as f32, count, dev)?;
         let mut x0 = x0_of(rigs.0, &xt, &t)?;

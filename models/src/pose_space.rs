@@ -110,13 +110,35 @@ impl Default for ModelLimits {
 pub enum SamplerSpec {
     /// Ancestral DDPM over all T steps.
     Ddpm,
-    /// DDIM with `steps` steps and stochasticity `eta`.
+    /// DDIM with `steps` steps, stochasticity `eta` and the plan spacing `plan_shift`.
     Ddim {
         /// 1..=T.
         steps: usize,
         /// 0 (deterministic) ..= 1.
         eta: f32,
+        /// Spacing of the steps ([`crate::diffusion::Schedule::plan_shifted`]), in
+        /// [`crate::diffusion::MIN_PLAN_SHIFT`]..=[`crate::diffusion::MAX_PLAN_SHIFT`]: 1 is
+        /// even spacing, below 1 puts more steps near the clean end. The model card's
+        /// [`crate::net::ModelMeta::ddim_plan_shift`] is the tuned value.
+        plan_shift: f32,
     },
+}
+
+impl SamplerSpec {
+    /// DDIM with `steps` steps and the given η and plan shift, each falling back to the
+    /// weights' tuned value in `meta` when `None` (what the service does for unset fields).
+    pub fn ddim_or_card(
+        steps: usize,
+        eta: Option<f32>,
+        plan_shift: Option<f32>,
+        meta: &ModelMeta,
+    ) -> Self {
+        SamplerSpec::Ddim {
+            steps,
+            eta: eta.unwrap_or(meta.ddim_eta),
+            plan_shift: plan_shift.unwrap_or(meta.ddim_plan_shift),
+        }
+    }
 }
 
 /// An edit handle: pull `joint` towards `target`.
@@ -544,12 +566,25 @@ impl PoseSpace {
                 self.check_count(count, self.limits.max_count, "count")?;
                 let sampler = match sampler {
                     SamplerSpec::Ddpm => Sampler::Ddpm,
-                    SamplerSpec::Ddim { steps, eta } => {
+                    SamplerSpec::Ddim {
+                        steps,
+                        eta,
+                        plan_shift,
+                    } => {
                         self.check_steps(steps, "steps")?;
                         if !(eta.is_finite() && (0.0..=1.0).contains(&eta)) {
                             return Err(invalid("eta", format!("{eta} is not in [0, 1]")));
                         }
-                        Sampler::Ddim { steps, eta }
+                        diffusion::check_plan_shift(plan_shift)
+                            .map_err(|msg| invalid("plan_shift", msg))?;
+                        // Only fresh samples take the shift: inversion, reconstruction,
+                        // interpolation and edits keep the even plan, whose inversion is the
+                        // more exact (MODEL_CARD, "Session-18 experiments").
+                        Sampler::Ddim {
+                            steps,
+                            eta,
+                            shift: plan_shift,
+                        }
                     }
                 };
                 let kind = match Guidance::bone_lengths(
@@ -776,6 +811,7 @@ impl PoseSpace {
         let kind = JobKind::Sample(Sampler::Ddim {
             steps: *steps,
             eta: 0.0,
+            shift: 1.0,
         });
         self.engine_job(rig, kind, *frames, 0, Some(points))
     }
@@ -796,7 +832,11 @@ impl PoseSpace {
                     latents: out.clone(),
                     poses,
                 };
-                let kind = JobKind::Sample(Sampler::Ddim { steps, eta: 0.0 });
+                let kind = JobKind::Sample(Sampler::Ddim {
+                    steps,
+                    eta: 0.0,
+                    shift: 1.0,
+                });
                 self.engine_job(&rig, kind, rows, 0, Some(out))?
             }
             ref n @ Next::Interpolate { .. } => self.interpolation_decode(&rig, n, &out)?,
@@ -830,7 +870,11 @@ impl PoseSpace {
         latent: &[f32],
     ) -> Result<Job, ModelError> {
         let kind = JobKind::Guided {
-            sampler: Sampler::Ddim { steps, eta: 0.0 },
+            sampler: Sampler::Ddim {
+                steps,
+                eta: 0.0,
+                shift: 1.0,
+            },
             guidance,
         };
         self.engine_job(

@@ -47,6 +47,50 @@ fn cosine_schedule_and_plans() {
 }
 
 #[test]
+fn shifted_plans_keep_their_length_and_move_steps_to_the_clean_end() {
+    let s = Schedule::cosine(100).unwrap();
+    for steps in 1..=100 {
+        assert_eq!(
+            s.plan_shifted(steps, 1.0).unwrap(),
+            s.plan(steps).unwrap(),
+            "shift 1 is the even plan ({steps} steps)"
+        );
+        for shift in [0.1, 0.4, 0.6, 2.0, 10.0] {
+            let p = s.plan_shifted(steps, shift).unwrap();
+            assert_eq!(p.len(), steps, "shift {shift}, {steps} steps");
+            assert_eq!(p[0], 99, "every plan starts at pure noise");
+            assert!(
+                p.windows(2).all(|w| w[1] < w[0]),
+                "strictly descending: shift {shift}, {steps} steps: {p:?}"
+            );
+        }
+    }
+    assert_eq!(
+        s.plan_shifted(100, 0.1).unwrap(),
+        (0..100).rev().collect::<Vec<_>>(),
+        "T steps visit every level whatever the shift"
+    );
+    // Shift 0.4 (the shipped default): finer steps at low noise, coarser at high noise.
+    let even = s.plan(25).unwrap();
+    let shifted = s.plan_shifted(25, 0.4).unwrap();
+    let low = |p: &[usize]| p.iter().filter(|&&t| t < 20).count();
+    assert!(
+        low(&shifted) > low(&even) && shifted[24] < even[24] && shifted[1] < even[1],
+        "even {even:?} vs shifted {shifted:?}"
+    );
+    let late = s.plan_shifted(25, 2.0).unwrap();
+    assert!(
+        low(&late) < low(&even),
+        "shift 2 moves steps to high noise: {late:?}"
+    );
+    for bad in [0.0, 0.05, 11.0, f32::NAN, f32::INFINITY, -1.0] {
+        let e = s.plan_shifted(25, bad).unwrap_err().to_string();
+        assert!(e.contains("plan_shift"), "{bad}: {e}");
+    }
+    assert!(s.plan_shifted(0, 0.4).is_err() && s.plan_shifted(101, 0.4).is_err());
+}
+
+#[test]
 fn ddpm_move_is_the_ddpm_posterior() {
     let s = Schedule::cosine(100).unwrap();
     for t in [1usize, 10, 50, 98, 99] {
@@ -109,6 +153,7 @@ fn sampling_is_seeded_and_reproducible() {
         Sampler::Ddim {
             steps: 10,
             eta: 0.5,
+            shift: 1.0,
         },
     ] {
         let a = diffusion::sample(&m, &r, 3, sampler, 7).unwrap();
@@ -145,7 +190,11 @@ fn per_row_timesteps_in_one_batch_match_separate_runs() {
         (
             r2.clone(),
             JobSpec {
-                kind: JobKind::Sample(Sampler::Ddim { steps: 7, eta: 1.0 }),
+                kind: JobKind::Sample(Sampler::Ddim {
+                    steps: 7,
+                    eta: 1.0,
+                    shift: 1.0,
+                }),
                 rows: 3,
                 seed: 2,
                 start: None,
@@ -157,6 +206,7 @@ fn per_row_timesteps_in_one_batch_match_separate_runs() {
                 kind: JobKind::Sample(Sampler::Ddim {
                     steps: 30,
                     eta: 0.0,
+                    shift: 1.0,
                 }),
                 rows: 1,
                 seed: 3,
@@ -269,6 +319,7 @@ fn guidance_reduces_the_handle_energy() {
     let sampler = Sampler::Ddim {
         steps: 20,
         eta: 0.0,
+        shift: 1.0,
     };
     let free = diffusion::sample(&m, &r, 4, sampler, 3).unwrap();
     let guided = diffusion::guided(&m, &r, 4, sampler, g.clone(), 3, None).unwrap();
@@ -291,6 +342,7 @@ fn last_moves_limits_guidance_to_the_end_of_the_plan() {
     let sampler = Sampler::Ddim {
         steps: 12,
         eta: 0.0,
+        shift: 1.0,
     };
     let run = |last_moves: Option<usize>| {
         let mut g = handles();
@@ -365,6 +417,7 @@ fn the_input_path_projects_bones_and_refuses_handles() {
     let sampler = Sampler::Ddim {
         steps: 10,
         eta: 0.0,
+        shift: 1.0,
     };
     let free = diffusion::sample(&m, &r, 3, sampler, 4).unwrap();
     let a = diffusion::guided(&m, &r, 3, sampler, g.clone(), 4, None).unwrap();
@@ -387,6 +440,7 @@ fn imputation_puts_the_handles_on_their_targets() {
     let sampler = Sampler::Ddim {
         steps: 10,
         eta: 0.0,
+        shift: 1.0,
     };
     let out = diffusion::guided(&m, &r, 3, sampler, g.clone(), 4, None).unwrap();
     let free = diffusion::sample(&m, &r, 3, sampler, 4).unwrap();
@@ -426,6 +480,7 @@ fn bone_term_and_guided_jobs_batch_with_others() {
     let sampler = Sampler::Ddim {
         steps: 10,
         eta: 0.0,
+        shift: 1.0,
     };
     let guided = JobSpec {
         kind: JobKind::Guided {
@@ -512,7 +567,11 @@ fn jobs_reject_bad_specs() {
     assert!(err(spec(JobKind::Sample(Sampler::Ddpm), 0, None)).contains("rows"));
     assert!(
         err(spec(
-            JobKind::Sample(Sampler::Ddim { steps: 0, eta: 0.0 }),
+            JobKind::Sample(Sampler::Ddim {
+                steps: 0,
+                eta: 0.0,
+                shift: 1.0
+            }),
             1,
             None
         ))
@@ -520,7 +579,11 @@ fn jobs_reject_bad_specs() {
     );
     assert!(
         err(spec(
-            JobKind::Sample(Sampler::Ddim { steps: 5, eta: 2.0 }),
+            JobKind::Sample(Sampler::Ddim {
+                steps: 5,
+                eta: 2.0,
+                shift: 1.0
+            }),
             1,
             None
         ))
@@ -567,7 +630,11 @@ fn large_batches_are_sliced_without_changing_results() {
     let rows = 50;
     assert!(rows * 50 > diffusion::engine::FORWARD_TOKENS);
     let spec = JobSpec {
-        kind: JobKind::Sample(Sampler::Ddim { steps: 1, eta: 0.0 }),
+        kind: JobKind::Sample(Sampler::Ddim {
+            steps: 1,
+            eta: 0.0,
+            shift: 1.0,
+        }),
         rows,
         seed: 3,
         start: None,
@@ -597,7 +664,11 @@ fn guided_batches_are_sliced_without_changing_results() {
     let m = model(8);
     let r = rig(&m, 10, 9);
     let (rows, n) = (45, 10);
-    let sampler = Sampler::Ddim { steps: 4, eta: 0.0 };
+    let sampler = Sampler::Ddim {
+        steps: 4,
+        eta: 0.0,
+        shift: 1.0,
+    };
     let spec = JobSpec {
         kind: JobKind::Sample(sampler),
         rows,
@@ -643,7 +714,11 @@ fn self_conditioning_carries_each_estimate_to_the_next_move() {
     m.set_ops(models::net::Ops::Fused);
     let (r1, r2) = (rig(&m, 10, 32), rig(&m, 6, 33));
     let s = m.schedule().clone();
-    let ddim = Sampler::Ddim { steps: 9, eta: 1.0 };
+    let ddim = Sampler::Ddim {
+        steps: 9,
+        eta: 1.0,
+        shift: 1.0,
+    };
     let specs = [
         (r1.clone(), JobKind::Sample(Sampler::Ddpm), 2),
         (r2.clone(), JobKind::Sample(ddim), 3),

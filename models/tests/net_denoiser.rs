@@ -517,6 +517,7 @@ fn weights_round_trip_through_dir_and_bytes() {
     meta.sigma_p = 0.042;
     meta.feature_mean[3] = 0.5;
     meta.ddim_eta = 0.75;
+    meta.ddim_plan_shift = 0.4;
     let dir = tempfile::tempdir().unwrap();
     weights::save(&varmap, &cfg, &meta, dir.path()).unwrap();
     let loaded = weights::load_dir(dir.path(), &Device::Cpu).unwrap();
@@ -566,11 +567,25 @@ fn weights_round_trip_through_dir_and_bytes() {
     let json = serde_json::to_vec(&card).unwrap();
     let e = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap_err();
     assert!(e.to_string().contains("meta.ddim_eta"), "{e}");
+    card.meta.ddim_eta = 0.75;
+    // The card's plan shift likewise; a card from before it reads as 1 (the even plan).
+    for bad in [0.0, 20.0, -1.0] {
+        card.meta.ddim_plan_shift = bad;
+        let json = serde_json::to_vec(&card).unwrap();
+        let e = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap_err();
+        assert!(e.to_string().contains("meta.ddim_plan_shift"), "{bad}: {e}");
+    }
+    card.meta.ddim_plan_shift = 0.4;
     let mut old = serde_json::to_value(&card).unwrap();
     old["meta"].as_object_mut().unwrap().remove("ddim_eta");
+    old["meta"]
+        .as_object_mut()
+        .unwrap()
+        .remove("ddim_plan_shift");
     let json = serde_json::to_vec(&old).unwrap();
     let loaded = weights::load_bytes(&bytes, Some(&json), &Device::Cpu).unwrap();
     assert_eq!(loaded.card.meta.ddim_eta, 0.0);
+    assert_eq!(loaded.card.meta.ddim_plan_shift, 1.0);
     assert!(weights::load_bytes(b"not safetensors", None, &Device::Cpu).is_err());
 }
 

@@ -25,7 +25,11 @@ fn sample(
     let req = JobRequest::Sample {
         count,
         seed,
-        sampler: SamplerSpec::Ddim { steps: 4, eta: 0.0 },
+        sampler: SamplerSpec::Ddim {
+            steps: 4,
+            eta: 0.0,
+            plan_shift: 1.0,
+        },
         bone_guidance: 0.0,
     };
     match space.run(&prepared, req).unwrap() {
@@ -53,7 +57,7 @@ fn a_model_trained_with_names_takes_them() {
         assert!(loss.is_finite());
     }
     let out = run.path().join("model");
-    t.export(&out, "test", 0.0).unwrap();
+    t.export(&out, "test", 0.0, 1.0).unwrap();
     let loaded = weights::load_dir(&out, &candle_core::Device::Cpu).unwrap();
     let meta = &loaded.card.meta;
     assert!(meta.name_features);
@@ -94,7 +98,7 @@ fn a_model_without_names_ignores_them() {
     let mut t = Trainer::new(&ds, tiny_config(false), run.path()).unwrap();
     t.train_step().unwrap();
     let out = run.path().join("model");
-    t.export(&out, "test", 0.0).unwrap();
+    t.export(&out, "test", 0.0, 1.0).unwrap();
     let loaded = weights::load_dir(&out, &candle_core::Device::Cpu).unwrap();
     assert!(!loaded.card.meta.name_features);
     let space = PoseSpace::from_loaded(loaded).unwrap();

@@ -72,7 +72,14 @@ pub fn sample(
         limits.max_count
     };
     let count = count_or_default("count", msg.count, defaults.count, max)?;
-    let sampler = sampler(msg.sampler, msg.steps, msg.eta, limits, defaults)?;
+    let sampler = sampler(
+        msg.sampler,
+        msg.steps,
+        msg.eta,
+        msg.plan_shift,
+        limits,
+        defaults,
+    )?;
     let output = output_spec(msg.output, defaults)?;
     let chunk_size = count_or_default(
         "chunk_size",
@@ -285,6 +292,7 @@ fn sampler(
     kind: i32,
     steps: u32,
     eta: Option<f32>,
+    plan_shift: Option<f32>,
     limits: &Limits,
     defaults: &Defaults,
 ) -> Result<SamplerSpec, RequestError> {
@@ -296,11 +304,18 @@ fn sampler(
             format!("{eta} is not in [0, 1]"),
         ));
     }
+    if let Some(shift) = plan_shift {
+        models::diffusion::check_plan_shift(shift)
+            .map_err(|msg| RequestError::invalid("plan_shift", msg))?;
+    }
     Ok(match kind {
-        pb::Sampler::Unspecified if steps == 0 && eta.is_none() => defaults.sampler,
+        pb::Sampler::Unspecified if steps == 0 && eta.is_none() && plan_shift.is_none() => {
+            defaults.sampler
+        }
         pb::Sampler::Unspecified | pb::Sampler::Ddim => SamplerSpec::Ddim {
             steps: steps_or_default("steps", steps, defaults.ddim_steps, limits)?,
             eta: eta.unwrap_or(defaults.ddim_eta),
+            plan_shift: plan_shift.unwrap_or(defaults.ddim_plan_shift),
         },
         pb::Sampler::Ddpm => SamplerSpec::Ddpm,
     })
@@ -537,6 +552,7 @@ pub fn service_info(meta: &ModelMeta, limits: &Limits, defaults: &Defaults) -> p
             sampler: pb_sampler(&defaults.sampler) as i32,
             ddim_steps: u32_of(defaults.ddim_steps),
             ddim_eta: defaults.ddim_eta,
+            ddim_plan_shift: defaults.ddim_plan_shift,
             invert_steps: u32_of(defaults.invert_steps),
             edit_steps: u32_of(defaults.edit_steps),
             edit_strength: defaults.edit_strength,

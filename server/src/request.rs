@@ -106,6 +106,9 @@ pub struct Defaults {
     pub ddim_steps: usize,
     /// DDIM η when unset: the model card's tuned value ([`models::net::ModelMeta::ddim_eta`]).
     pub ddim_eta: f32,
+    /// DDIM plan shift when unset: the model card's tuned value
+    /// ([`models::net::ModelMeta::ddim_plan_shift`]).
+    pub ddim_plan_shift: f32,
     /// Inversion steps.
     pub invert_steps: usize,
     /// ProjectEdit steps.
@@ -123,30 +126,36 @@ pub struct Defaults {
 }
 
 impl Defaults {
-    /// The defaults for weights whose card is `meta`: DDIM-25 with the card's η.
+    /// The defaults for weights whose card is `meta`: DDIM-25 with the card's η and
+    /// plan shift.
     pub fn for_model(meta: &models::net::ModelMeta) -> Defaults {
         Defaults {
             sampler: SamplerSpec::Ddim {
                 steps: 25,
                 eta: meta.ddim_eta,
+                plan_shift: meta.ddim_plan_shift,
             },
             ddim_eta: meta.ddim_eta,
+            ddim_plan_shift: meta.ddim_plan_shift,
             ..Defaults::default()
         }
     }
 }
 
 impl Default for Defaults {
-    /// Deterministic DDIM-25 (η 0), for weights without a tuned η.
+    /// Deterministic, evenly spaced DDIM-25 (η 0, plan shift 1), for weights without
+    /// tuned values.
     fn default() -> Defaults {
         Defaults {
             count: 1,
             sampler: SamplerSpec::Ddim {
                 steps: 25,
                 eta: 0.0,
+                plan_shift: 1.0,
             },
             ddim_steps: 25,
             ddim_eta: 0.0,
+            ddim_plan_shift: 1.0,
             invert_steps: 25,
             edit_steps: 25,
             edit_strength: 1.0,

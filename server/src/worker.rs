@@ -240,6 +240,7 @@ impl ModelThread {
                     sampler: SamplerSpec::Ddim {
                         steps: self.config.warmup_steps.max(1),
                         eta: 0.0,
+                        plan_shift: 1.0,
                     },
                     // The default, so that warm-up also runs the guided path.
                     bone_guidance: models::pose_space::DEFAULT_BONE_GUIDANCE,

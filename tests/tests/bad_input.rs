@@ -77,6 +77,13 @@ async fn bad_inputs_name_their_field() {
     let mut r = sample_req(&info.rig_id, 1, 0, 2);
     r.eta = Some(f32::NAN);
     assert!(message(&client.sample(r).await.unwrap_err()).starts_with("eta: "));
+    for bad in [0.0, -2.0, f32::NAN, 50.0] {
+        let mut r = sample_req(&info.rig_id, 1, 0, 2);
+        r.plan_shift = Some(bad);
+        let e = client.sample(r).await.expect_err("bad plan_shift");
+        assert_eq!(code(&e), Code::InvalidArgument);
+        assert!(message(&e).starts_with("plan_shift: "), "{e}");
+    }
     for bad in [-1.0, f32::NAN, 1e6] {
         let mut r = sample_req(&info.rig_id, 1, 0, 2);
         r.bone_guidance = Some(bad);

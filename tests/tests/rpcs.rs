@@ -53,6 +53,21 @@ async fn every_rpc_round_trips() {
         named.expect("the default eta").poses,
         "an unset eta is the default eta"
     );
+    // So does the DDIM plan shift; naming another one changes the poses.
+    assert_eq!(defaults.ddim_plan_shift, default.meta().ddim_plan_shift);
+    let unset = client.sample(sample_req(&info.rig_id, 2, 5, 4)).await;
+    let mut named = sample_req(&info.rig_id, 2, 5, 4);
+    named.plan_shift = Some(defaults.ddim_plan_shift);
+    let mut other = sample_req(&info.rig_id, 2, 5, 4);
+    other.plan_shift = Some(if defaults.ddim_plan_shift == 1.0 {
+        0.5
+    } else {
+        1.0
+    });
+    let (named, other) = (client.sample(named).await, client.sample(other).await);
+    let unset = unset.expect("unset plan shift").poses;
+    assert_eq!(unset, named.expect("the default plan shift").poses);
+    assert_ne!(unset, other.expect("another plan shift").poses);
 
     // The bone-length guidance reaches the model: switching it off changes the poses.
     let guided = client.sample(sample_req(&info.rig_id, 2, 3, 4)).await;

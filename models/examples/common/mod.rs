@@ -44,6 +44,7 @@ pub fn ddim_offsets(
         Sampler::Ddim {
             steps: 25,
             eta: 0.0,
+            shift: 1.0,
         },
         seed,
     )?;

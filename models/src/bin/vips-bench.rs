@@ -369,6 +369,7 @@ fn main() -> Result<()> {
     let ddim25 = Sampler::Ddim {
         steps: 25,
         eta: 0.0,
+        shift: 1.0,
     };
     println!();
     println!("| measurement {header}");

@@ -50,6 +50,11 @@ struct Args {
     /// model card's `ddim_eta` (what the service samples with) when absent.
     #[arg(long)]
     eta: Option<f32>,
+    /// DDIM plan shift of the distribution rows, in [0.1, 10] (1 = even steps; below 1 =
+    /// finer steps near the clean end). The model card's `ddim_plan_shift` when absent.
+    /// Inversion and edits always use the even plan, as the service does.
+    #[arg(long)]
+    plan_shift: Option<f32>,
     /// Samples per rig.
     #[arg(long, default_value_t = 200)]
     count: usize,
@@ -91,17 +96,9 @@ fn main() -> anyhow::Result<()> {
     };
     let sigma = space.meta().sigma_p;
     let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), false)?;
-    let eta = args.eta.unwrap_or(space.meta().ddim_eta);
-    anyhow::ensure!(
-        eta.is_finite() && (0.0..=1.0).contains(&eta),
-        "--eta: {eta} is not in [0, 1]"
-    );
     let sampler = match args.sampler.as_str() {
         "ddpm" => SamplerSpec::Ddpm,
-        "ddim" => SamplerSpec::Ddim {
-            steps: args.steps,
-            eta,
-        },
+        "ddim" => SamplerSpec::ddim_or_card(args.steps, args.eta, args.plan_shift, space.meta()),
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
     let split = match args.split.as_str() {
@@ -323,7 +320,11 @@ fn main() -> anyhow::Result<()> {
     )?;
     let sampler_text = match sampler {
         SamplerSpec::Ddpm => "DDPM (every one of the T steps)".to_string(),
-        SamplerSpec::Ddim { steps, eta } => format!("DDIM, {steps} steps, η {eta}"),
+        SamplerSpec::Ddim {
+            steps,
+            eta,
+            plan_shift,
+        } => format!("DDIM, {steps} steps, η {eta}, plan shift {plan_shift}"),
     };
     writeln!(md, "Sampler of the distribution rows: {sampler_text}.\n")?;
     writeln!(

@@ -35,6 +35,10 @@ struct Args {
     /// DDIM η in [0, 1]; the model card's `ddim_eta` (the weights' tuned default) when absent.
     #[arg(long)]
     eta: Option<f32>,
+    /// DDIM plan shift in [0.1, 10] (1 = even steps); the model card's `ddim_plan_shift` when
+    /// absent.
+    #[arg(long)]
+    plan_shift: Option<f32>,
     /// Bone-length guidance strength over the last steps (0 = the plain sampler)
     #[arg(long, default_value_t = DEFAULT_BONE_GUIDANCE)]
     bone_guidance: f32,
@@ -59,10 +63,7 @@ fn main() -> anyhow::Result<()> {
     };
     let sampler = match args.sampler.as_str() {
         "ddpm" => SamplerSpec::Ddpm,
-        "ddim" => SamplerSpec::Ddim {
-            steps: args.steps,
-            eta: args.eta.unwrap_or(space.meta().ddim_eta),
-        },
+        "ddim" => SamplerSpec::ddim_or_card(args.steps, args.eta, args.plan_shift, space.meta()),
         other => anyhow::bail!("--sampler: {other:?} is not ddpm or ddim"),
     };
     let bytes = std::fs::read(&args.file).with_context(|| args.file.display().to_string())?;

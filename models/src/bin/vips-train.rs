@@ -171,6 +171,11 @@ struct Args {
     /// [0, 1] (chosen by evaluating the dev run: `vips-eval --sampler ddim --eta E`).
     #[arg(long, default_value_t = 0.0)]
     ddim_eta: f32,
+    /// The DDIM plan shift written into the model card as the weights' default, in
+    /// [0.1, 10]; 1 is even spacing (chosen by evaluating the dev run:
+    /// `vips-eval --sampler ddim --plan-shift S`).
+    #[arg(long, default_value_t = 1.0)]
+    ddim_plan_shift: f32,
 }
 
 /// One `--creatures` entry: a [`Creature::name`].
@@ -232,6 +237,8 @@ fn main() -> anyhow::Result<()> {
         "--ddim-eta {} is not in [0, 1]",
         args.ddim_eta
     );
+    models::diffusion::check_plan_shift(args.ddim_plan_shift)
+        .map_err(|msg| anyhow::anyhow!("--ddim-plan-shift: {msg}"))?;
     anyhow::ensure!(
         (1..=100).contains(&args.low_t_levels),
         "--low-t-levels {} is not in 1..=100",
@@ -352,7 +359,12 @@ fn main() -> anyhow::Result<()> {
         ds.report.frames,
         std::env::args().skip(1).collect::<Vec<_>>().join(" ")
     );
-    trainer.export(&args.out.join("model"), &notes, args.ddim_eta)?;
+    trainer.export(
+        &args.out.join("model"),
+        &notes,
+        args.ddim_eta,
+        args.ddim_plan_shift,
+    )?;
     eprintln!("wrote {}", args.out.join("model").display());
     Ok(())
 }

@@ -41,12 +41,15 @@ pub const MAX_ROWS: usize = 4096;
 pub enum Sampler {
     /// Ancestral DDPM over all T steps.
     Ddpm,
-    /// DDIM with `steps` ∈ 1..=T steps and stochasticity `eta` ∈ [0, 1].
+    /// DDIM with `steps` ∈ 1..=T steps, stochasticity `eta` ∈ [0, 1] and the plan spacing
+    /// `shift` ([`Schedule::plan_shifted`]; 1 = even spacing).
     Ddim {
         /// Number of steps.
         steps: usize,
         /// η (0 = deterministic).
         eta: f32,
+        /// Plan shift (1 = [`Schedule::plan`]; below 1 = finer steps near the clean end).
+        shift: f32,
     },
 }
 
@@ -55,7 +58,7 @@ impl Sampler {
     pub fn moves(&self, schedule: &Schedule) -> Result<Vec<Move>, DiffusionError> {
         match *self {
             Sampler::Ddpm => Ok(ddpm_moves(schedule)),
-            Sampler::Ddim { steps, eta } => ddim_moves(schedule, steps, eta),
+            Sampler::Ddim { steps, eta, shift } => ddim_moves(schedule, steps, eta, shift),
         }
     }
 }

@@ -17,7 +17,7 @@ pub use guidance::{
     MAX_BONE_GUIDANCE,
 };
 pub use sample::{decode, guided, interpolate, invert, run_to_completion, sample, slerp};
-pub use schedule::{Schedule, ScheduleError};
+pub use schedule::{MAX_PLAN_SHIFT, MIN_PLAN_SHIFT, Schedule, ScheduleError, check_plan_shift};
 pub use step::{Coeffs, Move};
 
 use crate::net::NetError;

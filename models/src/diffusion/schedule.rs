@@ -128,4 +128,59 @@ impl Schedule {
         ts.dedup();
         Ok(ts)
     }
+
+    /// A `steps`-step plan whose spacing is shifted by `shift` ∈ [[`MIN_PLAN_SHIFT`],
+    /// [`MAX_PLAN_SHIFT`]]: with `u = 1 − k/steps`, step k sits at level
+    /// `round(T·v(u)) − 1`, `v(u) = s·u / (1 + (s − 1)·u)` (the time shift of SD3, applied
+    /// to the plan rather than to training). `shift < 1` puts more of the steps near the
+    /// clean end, where a skeleton's fine detail (bone lengths, contacts) is settled; `shift
+    /// > 1` puts them at high noise. `shift = 1` is [`Schedule::plan`], bit for bit.
+    ///
+    /// Every plan starts at T−1 and descends strictly with exactly `steps` entries: a level
+    /// that rounds onto the one before moves down by one, and none drops below the room the
+    /// steps after it need, so `steps = T` still visits every level.
+    pub fn plan_shifted(&self, steps: usize, shift: f32) -> Result<Vec<usize>, ScheduleError> {
+        check_plan_shift(shift).map_err(|msg| ScheduleError::Range {
+            field: "plan_shift",
+            msg,
+        })?;
+        if shift == 1.0 {
+            return self.plan(steps);
+        }
+        let total = self.len();
+        if steps == 0 || steps > total {
+            return Err(ScheduleError::Range {
+                field: "steps",
+                msg: format!("{steps} is not in 1..={total}"),
+            });
+        }
+        let s = f64::from(shift);
+        let mut ts: Vec<usize> = Vec::with_capacity(steps);
+        for k in 0..steps {
+            let u = 1.0 - k as f64 / steps as f64;
+            let v = s * u / (1.0 + (s - 1.0) * u);
+            let raw = ((total as f64 * v).round() as usize).saturating_sub(1);
+            let below_prev = ts.last().map_or(total - 1, |&p: &usize| p - 1);
+            // `steps − 1 − k` levels must remain below this one for the steps after it.
+            ts.push(raw.min(below_prev).max(steps - 1 - k));
+        }
+        Ok(ts)
+    }
+}
+
+/// Smallest plan shift [`Schedule::plan_shifted`] accepts.
+pub const MIN_PLAN_SHIFT: f32 = 0.1;
+/// Largest plan shift [`Schedule::plan_shifted`] accepts.
+pub const MAX_PLAN_SHIFT: f32 = 10.0;
+
+/// Checks a plan shift against [`MIN_PLAN_SHIFT`]..=[`MAX_PLAN_SHIFT`]; the error says what
+/// is wrong, for the caller to put under its own field name.
+pub fn check_plan_shift(shift: f32) -> Result<(), String> {
+    if shift.is_finite() && (MIN_PLAN_SHIFT..=MAX_PLAN_SHIFT).contains(&shift) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{shift} is not in [{MIN_PLAN_SHIFT}, {MAX_PLAN_SHIFT}]"
+        ))
+    }
 }

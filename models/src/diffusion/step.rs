@@ -120,11 +120,13 @@ pub fn ddpm_moves(schedule: &Schedule) -> Vec<Move> {
         .collect()
 }
 
-/// DDIM with `steps` steps (1..=T) and stochasticity η ∈ [0, 1].
+/// DDIM with `steps` steps (1..=T), stochasticity η ∈ [0, 1] and the plan spacing `shift`
+/// ([`Schedule::plan_shifted`]).
 pub fn ddim_moves(
     schedule: &Schedule,
     steps: usize,
     eta: f32,
+    shift: f32,
 ) -> Result<Vec<Move>, DiffusionError> {
     if !(eta.is_finite() && (0.0..=1.0).contains(&eta)) {
         return Err(DiffusionError::Input {
@@ -132,7 +134,7 @@ pub fn ddim_moves(
             msg: format!("{eta} is not in [0, 1]"),
         });
     }
-    let ts = schedule.plan(steps)?;
+    let ts = schedule.plan_shifted(steps, shift)?;
     Ok(ts
         .iter()
         .enumerate()

@@ -272,6 +272,17 @@ pub struct ModelMeta {
     /// falls, η = 0 those without. Absent (0: deterministic DDIM) in cards from before it.
     #[serde(default)]
     pub ddim_eta: f32,
+    /// The DDIM plan shift these weights sample with when a caller names none
+    /// ([`crate::diffusion::Schedule::plan_shifted`]; 1 = even spacing): the value their dev
+    /// evaluation chose (`models/MODEL_CARD.md`, "Session-18 experiments"). Absent (1) in
+    /// cards from before it.
+    #[serde(default = "even_plan")]
+    pub ddim_plan_shift: f32,
+}
+
+/// The even DDIM plan: the plan shift of cards from before the shift.
+fn even_plan() -> f32 {
+    1.0
 }
 
 impl ModelMeta {
@@ -287,6 +298,7 @@ impl ModelMeta {
             notes: String::new(),
             name_features: false,
             ddim_eta: 0.0,
+            ddim_plan_shift: 1.0,
         }
     }
 
@@ -304,6 +316,9 @@ impl ModelMeta {
                 "meta.ddim_eta",
                 format!("{} is not in [0, 1]", self.ddim_eta),
             );
+        }
+        if let Err(msg) = crate::diffusion::check_plan_shift(self.ddim_plan_shift) {
+            return bad("meta.ddim_plan_shift", msg);
         }
         if self.feature_mean.len() != cfg.feature_dim {
             return bad(

@@ -758,13 +758,21 @@ impl Trainer {
         Ok(())
     }
 
-    /// Writes the EMA weights with their card to `out` (the shippable model); `ddim_eta` is
-    /// the card's default DDIM η ([`ModelMeta::ddim_eta`]).
-    pub fn export(&self, out: &Path, notes: &str, ddim_eta: f32) -> Result<(), TrainError> {
+    /// Writes the EMA weights with their card to `out` (the shippable model); `ddim_eta` and
+    /// `ddim_plan_shift` are the card's default DDIM η and plan shift
+    /// ([`ModelMeta::ddim_eta`], [`ModelMeta::ddim_plan_shift`]).
+    pub fn export(
+        &self,
+        out: &Path,
+        notes: &str,
+        ddim_eta: f32,
+        ddim_plan_shift: f32,
+    ) -> Result<(), TrainError> {
         let mut meta = self.meta.clone();
         meta.train_steps = self.opt.step;
         meta.notes = notes.to_string();
         meta.ddim_eta = ddim_eta;
+        meta.ddim_plan_shift = ddim_plan_shift;
         weights::save_tensors(&self.ema.tensors(), &self.cfg.model, &meta, out)?;
         Ok(())
     }

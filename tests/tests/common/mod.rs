@@ -73,6 +73,7 @@ pub fn sample_req(rig: &str, count: u32, seed: u64, steps: u32) -> pb::SampleReq
         output: None,
         chunk_size: 0,
         bone_guidance: None,
+        plan_shift: None,
     }
 }
 
