@@ -4,9 +4,9 @@
 A model folder holds `model.json` and `model.safetensors`, and the safetensors header carries
 the same card under the `vips.card` metadata key (the embedded default weights are loaded
 from that copy). Session 19 used this to write `ddim_plan_shift` into the shipped allfs9 card
-without retraining:
+without retraining (first 0.4, then 1 once the fs9s1 dev run had been scored):
 
-    python3 models/experiments/session19/set_card_field.py models/weights/default ddim_plan_shift 0.4
+    python3 models/experiments/session19/set_card_field.py models/weights/default ddim_plan_shift 1.0
 
 The tensor data is copied unchanged; only the header's length and text change. `model.json`
 is rewritten with Python's number formatting (1e-05 for 0.00001), which reads back the same.
