@@ -808,11 +808,7 @@ impl PoseSpace {
             let alpha = f as f32 / (*frames - 1) as f32;
             points.extend(diffusion::slerp(&za, &zb, alpha));
         }
-        let kind = JobKind::Sample(Sampler::Ddim {
-            steps: *steps,
-            eta: 0.0,
-            shift: 1.0,
-        });
+        let kind = JobKind::Sample(Sampler::even_ddim(*steps));
         self.engine_job(rig, kind, *frames, 0, Some(points))
     }
 
@@ -832,11 +828,7 @@ impl PoseSpace {
                     latents: out.clone(),
                     poses,
                 };
-                let kind = JobKind::Sample(Sampler::Ddim {
-                    steps,
-                    eta: 0.0,
-                    shift: 1.0,
-                });
+                let kind = JobKind::Sample(Sampler::even_ddim(steps));
                 self.engine_job(&rig, kind, rows, 0, Some(out))?
             }
             ref n @ Next::Interpolate { .. } => self.interpolation_decode(&rig, n, &out)?,
@@ -870,11 +862,7 @@ impl PoseSpace {
         latent: &[f32],
     ) -> Result<Job, ModelError> {
         let kind = JobKind::Guided {
-            sampler: Sampler::Ddim {
-                steps,
-                eta: 0.0,
-                shift: 1.0,
-            },
+            sampler: Sampler::even_ddim(steps),
             guidance,
         };
         self.engine_job(

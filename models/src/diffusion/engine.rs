@@ -54,6 +54,16 @@ pub enum Sampler {
 }
 
 impl Sampler {
+    /// Deterministic DDIM (η 0) on the even plan: the decoder that pairs with DDIM inversion
+    /// ([`JobKind::Invert`] uses the same plan reversed), so a round trip stays exact.
+    pub fn even_ddim(steps: usize) -> Sampler {
+        Sampler::Ddim {
+            steps,
+            eta: 0.0,
+            shift: 1.0,
+        }
+    }
+
     /// The plan of this sampler.
     pub fn moves(&self, schedule: &Schedule) -> Result<Vec<Move>, DiffusionError> {
         match *self {

@@ -57,11 +57,7 @@ pub fn decode(
     rows: usize,
     steps: usize,
 ) -> Result<Vec<f32>, DiffusionError> {
-    let kind = JobKind::Sample(Sampler::Ddim {
-        steps,
-        eta: 0.0,
-        shift: 1.0,
-    });
+    let kind = JobKind::Sample(Sampler::even_ddim(steps));
     run_one(
         model,
         rig,
