@@ -621,10 +621,16 @@ fn attention_row<const F: bool, const W: usize>(
     let n = rel.n;
     let (nb, db) = (n.div_ceil(W), dh.div_ceil(W));
     let scale = 1.0 / (dh as f32).sqrt();
-    // The AVX-512 query loop reads q, its relation projections and v straight from `p`;
-    // only the keys need gathering into blocks.
+    // The x86 query loop ([`simd`]) reads q, its relation projections and v straight from
+    // `p`; only the keys need gathering into blocks. 16 lanes need AVX-512; 8 lanes need
+    // AVX2, which every AVX-512 CPU detected by [`isa`] also has.
     #[cfg(target_arch = "x86_64")]
-    let wide = F && W == 16 && isa() == Isa::Avx512;
+    let wide = F
+        && match W {
+            16 => isa() == Isa::Avx512,
+            8 => isa() != Isa::Scalar,
+            _ => false,
+        };
     #[cfg(not(target_arch = "x86_64"))]
     let wide = false;
     let (qlen, vlen) = if wide { (0, 0) } else { (n * dh, db * n) };
@@ -661,20 +667,28 @@ fn attention_row<const F: bool, const W: usize>(
         if wide {
             for i in 0..n {
                 let pi = &p[i * width..(i + 1) * width];
-                let q = avx512::Query {
+                let q = simd::Query {
                     q: &pi[qo..qo + dh],
                     scale,
                     qe: &pi[qeo..qeo + r],
                     kb: kb.as_flattened(),
                     ke: &ke,
                     onehot: &rel.onehot[i * r * npad..(i + 1) * r * npad],
+                    npad,
                     v: &p[vo..],
                     stride: width,
                     n,
                 };
                 let dst = &mut out[i * d + h * dh..i * d + (h + 1) * dh];
-                // SAFETY: `wide` is set only when isa() detected AVX-512F and FMA.
-                unsafe { q.run(&mut logits, dst) };
+                // SAFETY: `wide` is set only when isa() detected the width's instruction
+                // set (AVX-512F for 16 lanes, AVX2 for 8) and FMA.
+                unsafe {
+                    if W == 16 {
+                        q.run_avx512(&mut logits, dst)
+                    } else {
+                        q.run_avx2(&mut logits, dst)
+                    }
+                };
             }
             continue;
         }
@@ -722,7 +736,8 @@ fn attention_row<const F: bool, const W: usize>(
     }
 }
 
-/// The per-query loop of [`attention_row`] in AVX-512 intrinsics (16-lane blocks).
+/// The per-query loop of [`attention_row`] in x86 intrinsics, for 16-lane (AVX-512) and
+/// 8-lane (AVX2) vectors: one generic body over [`simd::Lanes`].
 ///
 /// The portable loop works one key block at a time, with two to four accumulators, so its
 /// multiply-adds wait on each other (perf showed the relation-bias chain as the hottest
@@ -731,11 +746,167 @@ fn attention_row<const F: bool, const W: usize>(
 /// eight independent chains, which the compiler would not keep in registers from the
 /// portable array code.
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+mod simd {
     use std::arch::x86_64::*;
 
-    /// One query of one head, over the row's gathered keys (16-lane layouts of
-    /// [`super::attention_row`]: `kb[(jb·dh + e)·16 + t]`, `ke[c·npad + j]`,
+    /// One x86 f32 vector type and the few operations the query loop needs. Each method
+    /// is compiled for its type's instruction set, so it inlines only into the matching
+    /// entry point ([`Query::run_avx512`], [`Query::run_avx2`]).
+    ///
+    /// # Safety
+    /// Every method needs the CPU features its implementation names.
+    pub(super) trait Lanes: Copy {
+        /// f32 lanes per vector.
+        const W: usize;
+        /// Which lanes of a partial block are live.
+        type Mask: Copy;
+        /// All lanes 0.
+        unsafe fn zero() -> Self;
+        /// All lanes `x`.
+        unsafe fn splat(x: f32) -> Self;
+        /// W floats from `p` (unaligned).
+        unsafe fn load(p: *const f32) -> Self;
+        /// W floats to `p` (unaligned).
+        unsafe fn store(p: *mut f32, v: Self);
+        /// `a + b`.
+        unsafe fn add(a: Self, b: Self) -> Self;
+        /// `a · b`.
+        unsafe fn mul(a: Self, b: Self) -> Self;
+        /// `a · b + c`, fused.
+        unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self;
+        /// The first `len` (≤ W) lanes.
+        unsafe fn mask(len: usize) -> Self::Mask;
+        /// The masked lanes from `p`, 0 elsewhere; masked-off lanes are not read.
+        unsafe fn load_masked(m: Self::Mask, p: *const f32) -> Self;
+        /// The masked lanes to `p`; masked-off lanes are not written.
+        unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self);
+    }
+
+    impl Lanes for __m512 {
+        const W: usize = 16;
+        type Mask = __mmask16;
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn zero() -> Self {
+            _mm512_setzero_ps()
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn splat(x: f32) -> Self {
+            _mm512_set1_ps(x)
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn load(p: *const f32) -> Self {
+            // SAFETY: the caller keeps p..p+16 inside one allocation.
+            unsafe { _mm512_loadu_ps(p) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn store(p: *mut f32, v: Self) {
+            // SAFETY: as for load.
+            unsafe { _mm512_storeu_ps(p, v) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            _mm512_add_ps(a, b)
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn mul(a: Self, b: Self) -> Self {
+            _mm512_mul_ps(a, b)
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+            _mm512_fmadd_ps(a, b, c)
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn mask(len: usize) -> Self::Mask {
+            ((1u32 << len.min(16)) - 1) as u16
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn load_masked(m: Self::Mask, p: *const f32) -> Self {
+            // SAFETY: the caller keeps the masked lanes inside one allocation.
+            unsafe { _mm512_maskz_loadu_ps(m, p) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self) {
+            // SAFETY: as for load_masked.
+            unsafe { _mm512_mask_storeu_ps(p, m, v) }
+        }
+    }
+
+    impl Lanes for __m256 {
+        const W: usize = 8;
+        type Mask = __m256i;
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn zero() -> Self {
+            _mm256_setzero_ps()
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn splat(x: f32) -> Self {
+            _mm256_set1_ps(x)
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn load(p: *const f32) -> Self {
+            // SAFETY: the caller keeps p..p+8 inside one allocation.
+            unsafe { _mm256_loadu_ps(p) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn store(p: *mut f32, v: Self) {
+            // SAFETY: as for load.
+            unsafe { _mm256_storeu_ps(p, v) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn add(a: Self, b: Self) -> Self {
+            _mm256_add_ps(a, b)
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn mul(a: Self, b: Self) -> Self {
+            _mm256_mul_ps(a, b)
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+            _mm256_fmadd_ps(a, b, c)
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn mask(len: usize) -> Self::Mask {
+            // Lane t is live when t < len (all bits set, as maskload wants).
+            _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(len.min(8) as i32),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            )
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn load_masked(m: Self::Mask, p: *const f32) -> Self {
+            // SAFETY: the caller keeps the masked lanes inside one allocation; maskload
+            // does not touch the others.
+            unsafe { _mm256_maskload_ps(p, m) }
+        }
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self) {
+            // SAFETY: as for load_masked.
+            unsafe { _mm256_maskstore_ps(p, m, v) }
+        }
+    }
+
+    /// One query of one head, over the row's gathered keys (W-lane layouts of
+    /// [`super::attention_row`]: `kb[(jb·dh + e)·W + t]`, `ke[c·npad + j]`,
     /// `onehot[c·npad + j]`) and its values in place.
     pub(super) struct Query<'a> {
         /// The query (`[dh]`, unscaled), read from its projection row.
@@ -744,12 +915,14 @@ mod avx512 {
         pub scale: f32,
         /// The query's relation projections q·E_q[c] (`[R]`).
         pub qe: &'a [f32],
-        /// The row's keys in 16-key blocks.
+        /// The row's keys in W-key blocks.
         pub kb: &'a [f32],
         /// The keys' relation projections k·E_k[c], class-major.
         pub ke: &'a [f32],
         /// This query's one-hot relation rows, class-major.
         pub onehot: &'a [f32],
+        /// The padded key count of `ke` and `onehot` rows (a multiple of 16).
+        pub npad: usize,
         /// Key j's value is `v[j·stride ..][..dh]` (the projection rows from this head's v).
         pub v: &'a [f32],
         /// Floats from one projection row to the next.
@@ -759,36 +932,60 @@ mod avx512 {
     }
 
     impl Query<'_> {
-        /// Softmax-weighted values of this query into `dst` (`[dh]`), with `logits`
-        /// (`[nb·16]`) as scratch.
+        /// [`Query::run`] in 16-lane AVX-512 vectors (`kb` in 16-key blocks).
         ///
         /// # Safety
-        /// The CPU must support AVX-512F and FMA.
+        /// The CPU must support AVX-512F, AVX2 and FMA.
         #[target_feature(enable = "avx512f,avx2,fma")]
-        pub(super) unsafe fn run(&self, logits: &mut [f32], dst: &mut [f32]) {
-            let (dh, r, n) = (self.q.len(), self.qe.len(), self.n);
-            let nb = n.div_ceil(16);
-            let npad = nb * 16;
-            let db = dh.div_ceil(16);
+        pub(super) unsafe fn run_avx512(&self, logits: &mut [f32], dst: &mut [f32]) {
+            // SAFETY: the features are enabled here.
+            unsafe { self.run::<__m512, 2, 4>(logits, dst) }
+        }
+
+        /// [`Query::run`] in 8-lane AVX2 vectors (`kb` in 8-key blocks).
+        ///
+        /// # Safety
+        /// The CPU must support AVX2 and FMA.
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn run_avx2(&self, logits: &mut [f32], dst: &mut [f32]) {
+            // SAFETY: the features are enabled here.
+            unsafe { self.run::<__m256, 4, 2>(logits, dst) }
+        }
+
+        /// Softmax-weighted values of this query into `dst` (`[dh]`), with `logits`
+        /// (`[nb·W]`) as scratch. Inlined into an entry point that enables V's features.
+        /// The values are summed VG blocks at a time with VK accumulators each: VG·VK = 8
+        /// chains, as in the scores, and for a 32-wide head one pass over the keys in
+        /// either width (2 × 16 or 4 × 8 lanes).
+        #[inline(always)]
+        unsafe fn run<V: Lanes, const VG: usize, const VK: usize>(
+            &self,
+            logits: &mut [f32],
+            dst: &mut [f32],
+        ) {
+            let (dh, r, n, w) = (self.q.len(), self.qe.len(), self.n, V::W);
+            let nb = n.div_ceil(w);
+            let db = dh.div_ceil(w);
             // Every pointer read below stays inside these bounds.
             assert!(
-                self.kb.len() >= nb * dh * 16
-                    && self.ke.len() >= r * npad
-                    && self.onehot.len() >= r * npad
+                self.kb.len() >= nb * dh * w
+                    && self.npad >= nb * w
+                    && self.ke.len() >= r * self.npad
+                    && self.onehot.len() >= r * self.npad
                     && self.v.len() >= n.saturating_sub(1) * self.stride + dh
-                    && logits.len() >= npad
+                    && logits.len() >= nb * w
                     && dst.len() == dh,
                 "attention buffers do not match {n} keys × {dh} dims × {r} classes"
             );
             let mut jb = 0;
             while jb + 4 <= nb {
                 // SAFETY: blocks jb..jb+4 are < nb (bounds asserted above).
-                unsafe { self.scores::<4>(jb, logits) };
+                unsafe { self.scores::<V, 4>(jb, logits) };
                 jb += 4;
             }
             while jb < nb {
                 // SAFETY: as above.
-                unsafe { self.scores::<1>(jb, logits) };
+                unsafe { self.scores::<V, 1>(jb, logits) };
                 jb += 1;
             }
             let max = super::lanes_max::<16>(&logits[..n]);
@@ -796,123 +993,138 @@ mod avx512 {
                 *l = super::fast_exp::<true>(*l - max);
             }
             let inv = 1.0 / super::lanes_sum::<16>(&logits[..n]);
+            let weights = &logits[..n];
+            let ptr = dst.as_mut_ptr();
+            let put = |cb: usize, a: V| {
+                let lo = cb * w;
+                // SAFETY: lanes lo..min(lo + W, dh) are inside dst. A masked store is only
+                // for a partial last block: it is slow on some CPUs (AMD Zen).
+                unsafe {
+                    let a = V::mul(a, V::splat(inv));
+                    if lo + w <= dh {
+                        V::store(ptr.add(lo), a)
+                    } else {
+                        V::store_masked(V::mask(dh - lo), ptr.add(lo), a)
+                    }
+                }
+            };
             let mut cb = 0;
             while cb < db {
-                let g = if cb + 1 < db { 2 } else { 1 };
-                // SAFETY: blocks cb..cb+g are < db (bounds asserted above).
-                let acc = unsafe { self.values(cb, g, &logits[..n]) };
-                for (u, a) in acc.iter().take(g).enumerate() {
-                    let lo = (cb + u) * 16;
-                    let len = (dh - lo).min(16);
-                    let mask: __mmask16 = ((1u32 << len) - 1) as u16;
-                    // SAFETY: lanes lo..lo+len are inside dst.
-                    unsafe {
-                        _mm512_mask_storeu_ps(
-                            dst.as_mut_ptr().add(lo),
-                            mask,
-                            _mm512_mul_ps(*a, _mm512_set1_ps(inv)),
-                        )
-                    };
+                if (cb + VG) * w <= dh {
+                    // SAFETY: blocks cb..cb+VG are whole and inside dh (checked just above).
+                    let acc = unsafe { self.values::<V, VG, VK, false>(cb, weights) };
+                    acc.into_iter()
+                        .enumerate()
+                        .for_each(|(u, a)| put(cb + u, a));
+                    cb += VG;
+                } else {
+                    // SAFETY: block cb is < db; lanes past dh are masked off.
+                    let [a] = unsafe { self.values::<V, 1, 4, true>(cb, weights) };
+                    put(cb, a);
+                    cb += 1;
                 }
-                cb += g;
             }
         }
 
         /// Logits of key blocks `jb0..jb0+G` into `logits`: q·k plus the relation bias
         /// Σ_c (q·E_q[c] + k·E_k[c])·onehot[c, j], even terms and odd terms in separate
         /// accumulators.
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        #[inline]
-        unsafe fn scores<const G: usize>(&self, jb0: usize, logits: &mut [f32]) {
-            let dh = self.q.len();
-            let npad = self.n.div_ceil(16) * 16;
+        #[inline(always)]
+        unsafe fn scores<V: Lanes, const G: usize>(&self, jb0: usize, logits: &mut [f32]) {
+            let (dh, w, npad) = (self.q.len(), V::W, self.npad);
             let (kb, ke, oh) = (self.kb.as_ptr(), self.ke.as_ptr(), self.onehot.as_ptr());
-            let mut a = [_mm512_setzero_ps(); G];
-            let mut b = [_mm512_setzero_ps(); G];
-            // SAFETY (all loads): offsets are below nb·dh·16 and r·npad, asserted in run.
+            // SAFETY (all loads): offsets are below nb·dh·W and r·npad, asserted in run.
             unsafe {
+                let mut a = [V::zero(); G];
+                let mut b = [V::zero(); G];
                 let mut e = 0;
                 while e + 1 < dh {
                     let (s0, s1) = (
-                        _mm512_set1_ps(self.q[e] * self.scale),
-                        _mm512_set1_ps(self.q[e + 1] * self.scale),
+                        V::splat(self.q[e] * self.scale),
+                        V::splat(self.q[e + 1] * self.scale),
                     );
                     for u in 0..G {
-                        let at = ((jb0 + u) * dh + e) * 16;
-                        a[u] = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), a[u]);
-                        b[u] = _mm512_fmadd_ps(s1, _mm512_loadu_ps(kb.add(at + 16)), b[u]);
+                        let at = ((jb0 + u) * dh + e) * w;
+                        a[u] = V::fmadd(s0, V::load(kb.add(at)), a[u]);
+                        b[u] = V::fmadd(s1, V::load(kb.add(at + w)), b[u]);
                     }
                     e += 2;
                 }
                 if e < dh {
-                    let s0 = _mm512_set1_ps(self.q[e] * self.scale);
+                    let s0 = V::splat(self.q[e] * self.scale);
                     for (u, a) in a.iter_mut().enumerate() {
-                        let at = ((jb0 + u) * dh + e) * 16;
-                        *a = _mm512_fmadd_ps(s0, _mm512_loadu_ps(kb.add(at)), *a);
+                        let at = ((jb0 + u) * dh + e) * w;
+                        *a = V::fmadd(s0, V::load(kb.add(at)), *a);
                     }
                 }
                 for (c, &qc) in self.qe.iter().enumerate() {
-                    let t = _mm512_set1_ps(qc);
+                    let t = V::splat(qc);
                     for u in 0..G {
-                        let at = c * npad + (jb0 + u) * 16;
-                        let x = _mm512_add_ps(t, _mm512_loadu_ps(ke.add(at)));
-                        let m = _mm512_loadu_ps(oh.add(at));
+                        let at = c * npad + (jb0 + u) * w;
+                        let x = V::add(t, V::load(ke.add(at)));
+                        let m = V::load(oh.add(at));
                         if c % 2 == 0 {
-                            a[u] = _mm512_fmadd_ps(x, m, a[u]);
+                            a[u] = V::fmadd(x, m, a[u]);
                         } else {
-                            b[u] = _mm512_fmadd_ps(x, m, b[u]);
+                            b[u] = V::fmadd(x, m, b[u]);
                         }
                     }
                 }
                 for u in 0..G {
-                    _mm512_storeu_ps(
-                        logits.as_mut_ptr().add((jb0 + u) * 16),
-                        _mm512_add_ps(a[u], b[u]),
-                    );
+                    V::store(logits.as_mut_ptr().add((jb0 + u) * w), V::add(a[u], b[u]));
                 }
             }
         }
 
-        /// `Σ_j w[j]·v_j` for value blocks `cb0..cb0+g` (g is 1 or 2), four accumulators
-        /// per block over j mod 4.
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        #[inline]
-        unsafe fn values(&self, cb0: usize, g: usize, w: &[f32]) -> [__m512; 2] {
+        /// `Σ_j w[j]·v_j` for the G value blocks from `cb0`, K accumulators per block over
+        /// j mod K. With `MASKED`, lanes past the head width are masked off (the block may
+        /// be partial); without, every block must lie whole inside it, and plain loads are
+        /// used (masked loads cost several times more on some CPUs: AMD Zen).
+        #[inline(always)]
+        unsafe fn values<V: Lanes, const G: usize, const K: usize, const MASKED: bool>(
+            &self,
+            cb0: usize,
+            w: &[f32],
+        ) -> [V; G] {
             let (n, dh) = (self.n, self.q.len());
             let v = self.v.as_ptr();
-            let masks: [__mmask16; 2] = std::array::from_fn(|u| {
-                let len = dh.saturating_sub((cb0 + u) * 16).min(16);
-                ((1u32 << len) - 1) as u16
-            });
-            let mut acc = [[_mm512_setzero_ps(); 4]; 2];
-            // SAFETY (all loads): lanes past the head width are masked off, so every read is
-            // below (n − 1)·stride + dh, asserted in run; the second block is read only when
-            // g is 2.
+            // SAFETY (all loads): every read is below (n − 1)·stride + dh, asserted in run:
+            // the blocks are whole inside dh, or masked at it.
             unsafe {
+                let masks: [V::Mask; G] =
+                    std::array::from_fn(|u| V::mask(dh.saturating_sub((cb0 + u) * V::W)));
                 let row = |cb: usize, j: usize| {
-                    _mm512_maskz_loadu_ps(masks[cb], v.add(j * self.stride + (cb0 + cb) * 16))
+                    let at = v.add(j * self.stride + (cb0 + cb) * V::W);
+                    if MASKED {
+                        V::load_masked(masks[cb], at)
+                    } else {
+                        V::load(at)
+                    }
                 };
+                let mut acc = [[V::zero(); K]; G];
                 let mut j = 0;
-                while j + 4 <= n {
-                    for u in 0..4 {
-                        let s = _mm512_set1_ps(w[j + u]);
-                        acc[0][u] = _mm512_fmadd_ps(s, row(0, j + u), acc[0][u]);
-                        if g == 2 {
-                            acc[1][u] = _mm512_fmadd_ps(s, row(1, j + u), acc[1][u]);
+                while j + K <= n {
+                    for u in 0..K {
+                        let s = V::splat(w[j + u]);
+                        for (cb, a) in acc.iter_mut().enumerate() {
+                            a[u] = V::fmadd(s, row(cb, j + u), a[u]);
                         }
                     }
-                    j += 4;
+                    j += K;
                 }
                 while j < n {
-                    let s = _mm512_set1_ps(w[j]);
-                    acc[0][0] = _mm512_fmadd_ps(s, row(0, j), acc[0][0]);
-                    if g == 2 {
-                        acc[1][0] = _mm512_fmadd_ps(s, row(1, j), acc[1][0]);
+                    let s = V::splat(w[j]);
+                    for (cb, a) in acc.iter_mut().enumerate() {
+                        a[0] = V::fmadd(s, row(cb, j), a[0]);
                     }
                     j += 1;
                 }
+                acc.map(|a| {
+                    a.into_iter()
+                        .reduce(|x, y| V::add(x, y))
+                        .unwrap_or(V::zero())
+                })
             }
-            acc.map(|a| _mm512_add_ps(_mm512_add_ps(a[0], a[1]), _mm512_add_ps(a[2], a[3])))
         }
     }
 }
@@ -1032,8 +1244,14 @@ mod tests {
         // (nodes, heads, head width, classes). 13 nodes and width 24 are multiples of
         // neither 8 nor 16, so every remainder path runs; 70 nodes make five 16-key blocks
         // (a group of four and one more) and width 40 three value blocks (a pair and one);
-        // width 17 and 3 classes are odd, for the unpaired last term of each sum.
-        for (n, heads, dh, r) in [(13, 2, 24, 4), (70, 2, 40, 5), (50, 3, 17, 3)] {
+        // width 17 and 3 classes are odd, for the unpaired last term of each sum; width 32
+        // (the shipped heads) is one whole pass of value blocks in either vector width.
+        for (n, heads, dh, r) in [
+            (13, 2, 24, 4),
+            (70, 2, 40, 5),
+            (50, 3, 17, 3),
+            (50, 4, 32, 12),
+        ] {
             let dims = AttnDims {
                 joints: n,
                 heads,
@@ -1058,7 +1276,10 @@ mod tests {
             );
             for (name, out) in [
                 ("portable, 16 lanes", run(attention_row::<false, 16>)),
-                ("fma, 8 lanes", run(attention_row::<true, 8>)),
+                (
+                    "fma, 8 lanes (AVX2 intrinsics where the CPU has them)",
+                    run(attention_row::<true, 8>),
+                ),
                 (
                     "fma, 16 lanes (AVX-512 intrinsics where the CPU has them)",
                     run(attention_row::<true, 16>),
