@@ -782,128 +782,92 @@ mod simd {
         unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self);
     }
 
-    impl Lanes for __m512 {
-        const W: usize = 16;
-        type Mask = __mmask16;
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn zero() -> Self {
-            _mm512_setzero_ps()
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn splat(x: f32) -> Self {
-            _mm512_set1_ps(x)
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn load(p: *const f32) -> Self {
-            // SAFETY: the caller keeps p..p+16 inside one allocation.
-            unsafe { _mm512_loadu_ps(p) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn store(p: *mut f32, v: Self) {
-            // SAFETY: as for load.
-            unsafe { _mm512_storeu_ps(p, v) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn add(a: Self, b: Self) -> Self {
-            _mm512_add_ps(a, b)
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn mul(a: Self, b: Self) -> Self {
-            _mm512_mul_ps(a, b)
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
-            _mm512_fmadd_ps(a, b, c)
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn mask(len: usize) -> Self::Mask {
-            ((1u32 << len.min(16)) - 1) as u16
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn load_masked(m: Self::Mask, p: *const f32) -> Self {
-            // SAFETY: the caller keeps the masked lanes inside one allocation.
-            unsafe { _mm512_maskz_loadu_ps(m, p) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self) {
-            // SAFETY: as for load_masked.
-            unsafe { _mm512_mask_storeu_ps(p, m, v) }
-        }
+    /// Implements [`Lanes`] for one vector type: each operation is one expression over that
+    /// type's intrinsics, compiled with its `$feat` features.
+    macro_rules! lanes {
+        ($v:ty, $w:literal, $mask:ty, $feat:literal,
+         zero $zero:ident, splat $splat:ident, load $load:ident, store $store:ident,
+         add $add:ident, mul $mul:ident, fmadd $fmadd:ident, mask_store $mstore:ident,
+         mask |$len:ident| $mk:expr, mask_load |$m:ident, $p:ident| $mload:expr) => {
+            impl Lanes for $v {
+                const W: usize = $w;
+                type Mask = $mask;
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn zero() -> Self {
+                    $zero()
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn splat(x: f32) -> Self {
+                    $splat(x)
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn load(p: *const f32) -> Self {
+                    // SAFETY: the caller keeps p..p+W inside one allocation.
+                    unsafe { $load(p) }
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn store(p: *mut f32, v: Self) {
+                    // SAFETY: as for load.
+                    unsafe { $store(p, v) }
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn add(a: Self, b: Self) -> Self {
+                    $add(a, b)
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn mul(a: Self, b: Self) -> Self {
+                    $mul(a, b)
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
+                    $fmadd(a, b, c)
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn mask($len: usize) -> Self::Mask {
+                    $mk
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn load_masked($m: Self::Mask, $p: *const f32) -> Self {
+                    // SAFETY: the caller keeps the masked lanes inside one allocation; the
+                    // masked-off lanes are not read.
+                    unsafe { $mload }
+                }
+                #[inline]
+                #[target_feature(enable = $feat)]
+                unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self) {
+                    // SAFETY: as for load_masked.
+                    unsafe { $mstore(p, m, v) }
+                }
+            }
+        };
     }
 
-    impl Lanes for __m256 {
-        const W: usize = 8;
-        type Mask = __m256i;
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn zero() -> Self {
-            _mm256_setzero_ps()
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn splat(x: f32) -> Self {
-            _mm256_set1_ps(x)
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn load(p: *const f32) -> Self {
-            // SAFETY: the caller keeps p..p+8 inside one allocation.
-            unsafe { _mm256_loadu_ps(p) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn store(p: *mut f32, v: Self) {
-            // SAFETY: as for load.
-            unsafe { _mm256_storeu_ps(p, v) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn add(a: Self, b: Self) -> Self {
-            _mm256_add_ps(a, b)
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn mul(a: Self, b: Self) -> Self {
-            _mm256_mul_ps(a, b)
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn fmadd(a: Self, b: Self, c: Self) -> Self {
-            _mm256_fmadd_ps(a, b, c)
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn mask(len: usize) -> Self::Mask {
-            // Lane t is live when t < len (all bits set, as maskload wants).
-            _mm256_cmpgt_epi32(
-                _mm256_set1_epi32(len.min(8) as i32),
-                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-            )
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn load_masked(m: Self::Mask, p: *const f32) -> Self {
-            // SAFETY: the caller keeps the masked lanes inside one allocation; maskload
-            // does not touch the others.
-            unsafe { _mm256_maskload_ps(p, m) }
-        }
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn store_masked(m: Self::Mask, p: *mut f32, v: Self) {
-            // SAFETY: as for load_masked.
-            unsafe { _mm256_maskstore_ps(p, m, v) }
-        }
-    }
+    lanes!(__m512, 16, __mmask16, "avx512f",
+        zero _mm512_setzero_ps, splat _mm512_set1_ps, load _mm512_loadu_ps,
+        store _mm512_storeu_ps, add _mm512_add_ps, mul _mm512_mul_ps, fmadd _mm512_fmadd_ps,
+        mask_store _mm512_mask_storeu_ps,
+        mask |len| ((1u32 << len.min(16)) - 1) as u16,
+        mask_load |m, p| _mm512_maskz_loadu_ps(m, p));
+
+    // An AVX2 lane is live when all its bits are set, as maskload and maskstore want.
+    lanes!(__m256, 8, __m256i, "avx2,fma",
+        zero _mm256_setzero_ps, splat _mm256_set1_ps, load _mm256_loadu_ps,
+        store _mm256_storeu_ps, add _mm256_add_ps, mul _mm256_mul_ps, fmadd _mm256_fmadd_ps,
+        mask_store _mm256_maskstore_ps,
+        mask |len| _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(len.min(8) as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        ),
+        mask_load |m, p| _mm256_maskload_ps(p, m));
 
     /// One query of one head, over the row's gathered keys (W-lane layouts of
     /// [`super::attention_row`]: `kb[(jb·dh + e)·W + t]`, `ke[c·npad + j]`,
