@@ -605,9 +605,12 @@ fn lanes_sum<const W: usize>(v: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
 }
 
-/// The attention of one batch row, all heads. Per head the row's keys and values are first
-/// gathered into W-wide blocks (one vector register: 8 lanes for AVX2, 16 for AVX-512) (`kᵀ` as `[key block][dim]`, `v` as `[dim block][key]`), so
-/// both products run as unit-stride multiply-adds into register accumulators.
+/// The attention of one batch row, all heads. Per head the row's keys are first gathered
+/// into W-wide blocks (one vector register: 8 lanes for AVX2, 16 for AVX-512; `kᵀ` as
+/// `[key block][dim]`), so the scores run as unit-stride multiply-adds into register
+/// accumulators. The x86 FMA builds then run each query in intrinsics ([`simd`]), reading
+/// the values in place; the portable loop also gathers the queries and the values (`v` as
+/// `[dim block][key]`).
 #[inline(always)]
 fn attention_row<const F: bool, const W: usize>(
     dims: AttnDims,
