@@ -123,7 +123,7 @@ fn poses_export_onto_every_animated_shared_rig() {
         );
     }
     eprintln!(
-        "exported onto {exported} of {} shared rigs ({draco} Draco files refused by the importer); \
+        "exported onto {exported} of {} shared rigs ({draco} refused as undecodable Draco); \
          worst re-import error {worst:e} of the bbox diagonal",
         files.len()
     );

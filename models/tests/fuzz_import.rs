@@ -1,7 +1,7 @@
 //! Fuzz-style robustness test: no input may make `import_rig` panic.
 //!
 //! 12,000 reproducible cases (ChaCha8, fixed seed): arbitrary bytes, GLB-looking and
-//! JSON-looking garbage, and mutations of valid rigs (bit flips, byte stores, truncations,
+//! JSON-looking garbage, and mutations of valid rigs, a Draco-compressed one among them (bit flips, byte stores, truncations,
 //! splices between seeds, and number replacements inside the JSON, which reach past the JSON
 //! parser into the skeleton, mesh and animation code). Each case runs under `catch_unwind`;
 //! a panic is reported with the case index and kind so it can be replayed with `case(i)`.
@@ -67,6 +67,9 @@ fn seeds() -> Vec<Vec<u8>> {
     for kind in [Creature::Snake, Creature::Bird] {
         out.push(procedural::glb(kind, 1).expect("procedural export"));
     }
+    // A Draco-compressed creature: mutations reach the Draco decoder and the checks after it.
+    let snake = procedural::glb(Creature::Snake, 1).expect("procedural export");
+    out.push(import_util::draco::dracoify(&snake, Some(11)));
     out
 }
 

@@ -391,6 +391,52 @@ async fn structured_rig_uploads_and_samples() {
     server.shutdown().await.expect("shutdown");
 }
 
+/// A Draco-compressed GLB (`KHR_draco_mesh_compression`, as gltf-transform or Blender export
+/// it) uploads to the same rig as the plain file and samples; a damaged stream is refused by
+/// name and the server goes on serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn draco_rigs_upload_and_sample() {
+    let (server, client) = start(config()).await;
+    let plain = client.upload_glb(biped()).await.expect("plain upload");
+    let draco = client
+        .upload_glb(draco_biped())
+        .await
+        .expect("Draco upload");
+    assert_ne!(draco.rig_id, plain.rig_id, "other bytes, other id");
+    assert_eq!(draco.node_count, plain.node_count);
+    let names =
+        |i: &pb::RigInfo| -> Vec<String> { i.joints.iter().map(|j| j.name.clone()).collect() };
+    assert_eq!(names(&draco), names(&plain));
+    assert!(draco.vertex_count > 0);
+    let s = client
+        .sample(sample_req(&draco.rig_id, 2, 5, 4))
+        .await
+        .expect("sample the Draco rig")
+        .poses
+        .expect("poses");
+    assert_eq!(s.poses.len(), 2);
+
+    // The stream cut to 8 bytes.
+    let parts = models::rig::glb::read_glb(&draco_biped()).unwrap();
+    let mut doc = parts.json;
+    let ext = &doc["meshes"][0]["primitives"][0]["extensions"]["KHR_draco_mesh_compression"];
+    let view = ext["bufferView"].as_u64().unwrap() as usize;
+    doc["bufferViews"][view]["byteLength"] = serde_json::json!(8);
+    let bad = models::rig::glb::write_glb(&doc, &parts.bin.unwrap()).unwrap();
+    let e = client.upload_glb(bad).await.expect_err("a cut stream");
+    assert_eq!(code(&e), tonic::Code::InvalidArgument);
+    assert!(
+        message(&e).contains("KHR_draco_mesh_compression"),
+        "{}",
+        message(&e)
+    );
+    client
+        .sample(sample_req(&draco.rig_id, 1, 6, 4))
+        .await
+        .expect("still serving");
+    server.shutdown().await.expect("shutdown");
+}
+
 /// Reflection lists the service; metrics count requests by RPC and code.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reflection_and_metrics() {

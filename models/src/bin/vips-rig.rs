@@ -34,9 +34,13 @@ struct ImportArgs {
     /// Skin index to import (default: the skin covering the most vertices).
     #[arg(long)]
     skin: Option<usize>,
-    /// Import Draco-compressed files as skeleton-only rigs instead of refusing them.
+    /// Import files whose Draco-compressed mesh does not decode as skeleton-only rigs instead
+    /// of refusing them.
     #[arg(long)]
     skeleton_only_if_undecodable: bool,
+    /// Do not decode Draco-compressed meshes (they are then undecodable; see above).
+    #[arg(long)]
+    no_draco: bool,
 }
 
 impl ImportArgs {
@@ -45,6 +49,7 @@ impl ImportArgs {
             fps: self.fps,
             skin: self.skin,
             skeleton_only_if_mesh_undecodable: self.skeleton_only_if_undecodable,
+            decode_draco: !self.no_draco,
             ..ImportOptions::default()
         }
     }

@@ -118,6 +118,10 @@ struct Args {
     /// beside the cycle), so training sees whole-body moves on made topologies.
     #[arg(long)]
     repertoire: bool,
+    /// Decode the meshes of Draco-compressed files (off: they train skeleton-only, as every
+    /// shipped model so far did).
+    #[arg(long)]
+    draco_meshes: bool,
     /// The procedural creature kinds `--procedural` makes, comma-separated (quadruped, biped,
     /// snake, centipede, bird, theropod, sauropod); by default the first five.
     #[arg(long, value_delimiter = ',', value_parser = parse_creature)]
@@ -265,6 +269,7 @@ fn main() -> anyhow::Result<()> {
         &BuildOptions {
             procedural_seeds: args.procedural,
             procedural_repertoire: args.repertoire,
+            draco_meshes: args.draco_meshes,
             procedural_kinds: args
                 .creatures
                 .clone()

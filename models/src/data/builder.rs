@@ -33,6 +33,10 @@ pub struct BuildOptions {
     /// Which procedural creature kinds [`BuildOptions::procedural_seeds`] makes
     /// ([`Creature::CLASSIC`] by default).
     pub procedural_kinds: Vec<Creature>,
+    /// Decode the meshes of Draco-compressed files (`KHR_draco_mesh_compression`). Off by
+    /// default: every shipped model so far was trained with those files skeleton-only (every
+    /// joint a node, no mesh features), and the default keeps their commands reproducible.
+    pub draco_meshes: bool,
 }
 
 impl Default for BuildOptions {
@@ -43,6 +47,7 @@ impl Default for BuildOptions {
             procedural_seeds: 0,
             procedural_repertoire: false,
             procedural_kinds: Creature::CLASSIC.to_vec(),
+            draco_meshes: false,
         }
     }
 }
@@ -259,8 +264,9 @@ pub fn build_dataset(
     };
     let import_opts = ImportOptions {
         fps: opts.fps,
-        // Draco-compressed meshes cannot be decoded here; their skeletons and clips are still
-        // good training data.
+        // A Draco stream that is off (the default) or does not decode still leaves good
+        // training data: the skeleton and clips are never compressed.
+        decode_draco: opts.draco_meshes,
         skeleton_only_if_mesh_undecodable: true,
         ..ImportOptions::default()
     };

@@ -85,6 +85,9 @@ pub fn load_or_build(
         let names: Vec<&str> = opts.procedural_kinds.iter().map(|k| k.name()).collect();
         h.update(format!(" kinds={}", names.join(",")));
     }
+    if opts.draco_meshes {
+        h.update(" draco");
+    }
     let key = hex::encode(h.finalize());
     if !rebuild && let Some(ds) = store::load(cache_dir, "dataset", &key)? {
         return Ok(ds);

@@ -2,6 +2,8 @@
 //! small reference rig that the import tests tweak.
 #![allow(dead_code)]
 
+pub mod draco;
+
 use base64::Engine as _;
 use glam::{Mat4, Quat, Vec3};
 use serde_json::{Value, json};

@@ -5,6 +5,10 @@
 
 use std::time::Duration;
 
+/// Draco test files, shared with the models crate's import tests.
+#[path = "../../../models/tests/import_util/draco.rs"]
+pub mod draco;
+
 use client::{Client, ConnectOptions, pb};
 use models::rig::procedural::{self, Creature};
 use server::config::Config;
@@ -57,6 +61,11 @@ pub fn biped() -> Vec<u8> {
 }
 
 /// The procedural snake as GLB.
+/// The biped with its mesh Draco-compressed (positions quantised to 14 bits).
+pub fn draco_biped() -> Vec<u8> {
+    draco::dracoify(&biped(), Some(14))
+}
+
 pub fn snake() -> Vec<u8> {
     procedural::glb(Creature::Snake, 1).expect("snake GLB")
 }

@@ -118,7 +118,7 @@ fn decode_component(ct: u32, b: &[u8], normalized: bool) -> f64 {
 }
 
 /// The byte range `[start, start + len)` of buffer view `view`, checked against its buffer.
-fn view_bytes<'d>(
+pub(crate) fn view_bytes<'d>(
     doc: &'d Document,
     view: usize,
     what: &str,

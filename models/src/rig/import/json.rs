@@ -3,7 +3,7 @@
 //! Why not `gltf::json::Root`: its validation pass indexes arrays with unchecked indices (a
 //! primitive's POSITION accessor) and so panics on some malformed files, and without the
 //! crate's `extensions` feature it drops the `KHR_draco_mesh_compression` object the importer
-//! needs. These plain serde structs are lenient (unknown fields ignored, defaults per the
+//! decodes. These plain serde structs are lenient (unknown fields ignored, defaults per the
 //! spec), and every index in them is checked where it is used.
 
 use std::collections::BTreeMap;
@@ -73,10 +73,10 @@ pub(crate) struct Primitive {
 /// The primitive extensions the importer looks for.
 #[derive(Debug, Default, Deserialize)]
 pub(crate) struct PrimitiveExtensions {
-    /// `KHR_draco_mesh_compression`: only its presence matters (the importer does not decode
-    /// Draco; see the module docs of `rig::import`).
+    /// `KHR_draco_mesh_compression`, kept as JSON so that a malformed object gets an error
+    /// naming its field (`rig::import::draco::Extension::parse`) rather than a serde message.
     #[serde(rename = "KHR_draco_mesh_compression")]
-    pub draco: Option<serde::de::IgnoredAny>,
+    pub draco: Option<serde_json::Value>,
 }
 
 /// A skin: joints and their inverse bind matrices.

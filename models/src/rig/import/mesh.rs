@@ -17,20 +17,23 @@ use glam::{Mat3, Mat4, Vec3};
 
 use super::accessor;
 use super::container::Document;
+use super::draco;
 use super::error::{ImportError, lookup};
 use super::scene::Scene;
 use super::skeleton;
 use super::warn::Warnings;
 use crate::rig::types::{Influences, Joint, Mesh};
 
-/// Why Draco primitives are refused (see the module docs of [`super`]).
-pub(crate) const DRACO_UNSUPPORTED: &str = "Draco-compressed geometry is not decoded by this importer (set ImportOptions::skeleton_only_if_mesh_undecodable to import the skeleton and clips without the mesh)";
+/// Why a Draco primitive is refused when decoding is switched off.
+pub(crate) const DRACO_OFF: &str = "Draco decoding is switched off (ImportOptions::decode_draco); set ImportOptions::skeleton_only_if_mesh_undecodable to import the skeleton and clips without the mesh";
 
 /// Limits that bound the work a file can ask for.
 pub(crate) struct Limits {
     pub max_vertices: usize,
     /// Upper bound on triangle corners (indices) over all primitives.
     pub max_indices: usize,
+    /// Decode `KHR_draco_mesh_compression` primitives (else they are refused).
+    pub decode_draco: bool,
 }
 
 /// How one mesh node's vertices reach the scene frame.
@@ -183,90 +186,115 @@ fn bindings(
     Ok(out)
 }
 
-/// Reads a primitive's attributes from accessors (or from its Draco stream).
+/// Reads a primitive's attributes from accessors, or from its Draco stream for the
+/// attributes the stream carries. `declared` is the POSITION accessor's count.
 fn read_primitive(
     doc: &Document,
     mesh: usize,
     p: usize,
     want_skin: bool,
+    declared: usize,
+    limits: &Limits,
 ) -> Result<PrimData, ImportError> {
     let prim = &doc.root.meshes[mesh].primitives[p];
-    if prim.extensions.as_ref().is_some_and(|e| e.draco.is_some()) {
+    let ext = match prim.extensions.as_ref().and_then(|e| e.draco.as_ref()) {
+        Some(_) if !limits.decode_draco => {
+            return Err(ImportError::Draco {
+                mesh,
+                primitive: p,
+                reason: DRACO_OFF.into(),
+            });
+        }
+        Some(v) => Some(draco::Extension::parse(v, mesh, p)?),
+        None => None,
+    };
+    if ext.is_some() && prim.mode.unwrap_or(4) != 4 {
         return Err(ImportError::Draco {
             mesh,
             primitive: p,
-            reason: DRACO_UNSUPPORTED.into(),
+            reason: format!(
+                "mode {} is not decoded; a Draco primitive must be TRIANGLES (4)",
+                prim.mode.unwrap_or(4)
+            ),
         });
     }
-    let at = |name: &str| prim.attributes.get(name).copied();
-    let what = |name: &str| format!("mesh {mesh} primitive {p} {name}");
-    let pos_acc = at("POSITION").ok_or_else(|| prim_err(mesh, p, "has no POSITION"))?;
-    let positions: Vec<Vec3> = accessor::read_f32(doc, pos_acc, &what("POSITION"), 3)?
-        .chunks_exact(3)
-        .map(|c| Vec3::new(c[0], c[1], c[2]))
-        .collect();
-    let n = positions.len();
-    let normals = match at("NORMAL") {
-        Some(a) => {
-            let v = accessor::read_f32(doc, a, &what("NORMAL"), 3)?;
-            if v.len() != n * 3 {
-                return Err(prim_err(
-                    mesh,
-                    p,
-                    format!("NORMAL has {} vertices, POSITION {n}", v.len() / 3),
-                ));
-            }
-            Some(
-                v.chunks_exact(3)
-                    .map(|c| Vec3::new(c[0], c[1], c[2]))
-                    .collect(),
-            )
-        }
+    let ceilings = draco::Ceilings {
+        max_points: declared,
+        max_faces: limits.max_indices / 3,
+    };
+    let stream = match &ext {
+        Some(e) => Some(draco::decode(doc, mesh, p, e, &ceilings)?),
         None => None,
     };
-    let indices = match prim.indices {
-        Some(a) => Some(accessor::read_u32(doc, a, &what("indices"), 1)?),
+    let in_stream = |name: &str| ext.as_ref().is_some_and(|e| e.has(name));
+    let at = |name: &str| prim.attributes.get(name).copied();
+    let what = |name: &str| format!("mesh {mesh} primitive {p} {name}");
+    // A float attribute of `width` components from the stream or from its accessor.
+    let floats = |name: &str, width: usize| -> Result<Option<Vec<f32>>, ImportError> {
+        match (&stream, at(name)) {
+            (Some(d), acc) if in_stream(name) => {
+                let normalized = acc
+                    .and_then(|a| doc.root.accessors.get(a))
+                    .is_some_and(|a| a.normalized);
+                d.f32s(name, width, normalized)
+            }
+            (_, Some(a)) => accessor::read_f32(doc, a, &what(name), width).map(Some),
+            (_, None) => Ok(None),
+        }
+    };
+    let to_vec3 = |v: Vec<f32>| -> Vec<Vec3> {
+        v.chunks_exact(3)
+            .map(|c| Vec3::new(c[0], c[1], c[2]))
+            .collect()
+    };
+    let positions =
+        to_vec3(floats("POSITION", 3)?.ok_or_else(|| prim_err(mesh, p, "has no POSITION"))?);
+    let n = positions.len();
+    let normals = match floats("NORMAL", 3)? {
+        Some(v) if v.len() != n * 3 => {
+            return Err(prim_err(
+                mesh,
+                p,
+                format!("NORMAL has {} vertices, POSITION {n}", v.len() / 3),
+            ));
+        }
+        Some(v) => Some(to_vec3(v)),
         None => None,
+    };
+    let indices = match (&stream, prim.indices) {
+        // With Draco the faces are the stream's, whatever the indices accessor says.
+        (Some(d), _) => Some(d.indices()),
+        (None, Some(a)) => Some(accessor::read_u32(doc, a, &what("indices"), 1)?),
+        (None, None) => None,
     };
     let mut joints = Vec::new();
     let mut weights = Vec::new();
     if want_skin {
         for set in 0.. {
-            let (Some(ja), Some(wa)) =
-                (at(&format!("JOINTS_{set}")), at(&format!("WEIGHTS_{set}")))
-            else {
+            let (jn, wn) = (format!("JOINTS_{set}"), format!("WEIGHTS_{set}"));
+            let has = |name: &str| in_stream(name) || at(name).is_some();
+            if !(has(&jn) && has(&wn)) {
                 break;
-            };
-            let j = accessor::read_u32(doc, ja, &what(&format!("JOINTS_{set}")), 4)?;
-            let wv = accessor::read(doc, wa, &what(&format!("WEIGHTS_{set}")))?;
-            accessor::expect(
-                &wv,
-                wa,
-                &what(&format!("WEIGHTS_{set}")),
-                &[4],
-                &[accessor::F32, accessor::U8, accessor::U16],
-                true,
-            )?;
-            if wv.component_type != accessor::F32 && !wv.normalized {
-                return Err(ImportError::Accessor {
-                    accessor: wa,
-                    reason: format!(
-                        "{}: integer weights must be normalized",
-                        what(&format!("WEIGHTS_{set}"))
-                    ),
-                });
             }
-            if j.len() != n * 4 || wv.data.len() != n * 4 {
+            let j = match (&stream, at(&jn)) {
+                (Some(d), _) if in_stream(&jn) => d.u32s(&jn, 4)?.unwrap_or_default(),
+                (_, Some(a)) => accessor::read_u32(doc, a, &what(&jn), 4)?,
+                (_, None) => Vec::new(),
+            };
+            let w = match (&stream, at(&wn)) {
+                (Some(_), _) if in_stream(&wn) => floats(&wn, 4)?.unwrap_or_default(),
+                (_, Some(a)) => read_weights(doc, a, &what(&wn))?,
+                (_, None) => Vec::new(),
+            };
+            if j.len() != n * 4 || w.len() != n * 4 {
                 return Err(prim_err(
                     mesh,
                     p,
-                    format!(
-                        "JOINTS_{set}/WEIGHTS_{set} do not have one entry per vertex ({n} vertices)"
-                    ),
+                    format!("{jn}/{wn} do not have one entry per vertex ({n} vertices)"),
                 ));
             }
             joints.push(j);
-            weights.push(wv.data.into_iter().map(|x| x as f32).collect());
+            weights.push(w);
         }
     }
     Ok(PrimData {
@@ -276,6 +304,26 @@ fn read_primitive(
         joints,
         weights,
     })
+}
+
+/// A WEIGHTS_n accessor as floats: float, or normalised unsigned bytes or shorts.
+fn read_weights(doc: &Document, a: usize, what: &str) -> Result<Vec<f32>, ImportError> {
+    let wv = accessor::read(doc, a, what)?;
+    accessor::expect(
+        &wv,
+        a,
+        what,
+        &[4],
+        &[accessor::F32, accessor::U8, accessor::U16],
+        true,
+    )?;
+    if wv.component_type != accessor::F32 && !wv.normalized {
+        return Err(ImportError::Accessor {
+            accessor: a,
+            reason: format!("{what}: integer weights must be normalized"),
+        });
+    }
+    Ok(wv.data.into_iter().map(|x| x as f32).collect())
 }
 
 /// Triangle corner list for a primitive mode; `None` for non-triangle modes.
@@ -388,7 +436,7 @@ pub(crate) fn build(
             if !skinned && prim.attributes.contains_key("JOINTS_0") {
                 ignored_skin_attrs.push(format!("node {node} mesh {mesh} primitive {p}"));
             }
-            let data = read_primitive(doc, mesh, p, skinned)?;
+            let data = read_primitive(doc, mesh, p, skinned, n_here, limits)?;
             let n = data.positions.len();
             if n > n_here {
                 return Err(prim_err(

@@ -25,20 +25,20 @@
 //! [`Rig::warnings`]; input with no clear meaning is refused with an [`ImportError`] that names
 //! the object. No input makes the importer panic (see `tests/fuzz_import.rs`).
 //!
-//! **KHR_draco_mesh_compression** is not decoded. A file whose rig geometry is Draco-compressed
-//! is refused with [`ImportError::Draco`], which names the extension, the mesh and the
-//! primitive; with [`ImportOptions::skeleton_only_if_mesh_undecodable`] it imports instead as a
-//! skeleton-only rig (skeleton, rest pose and clips are not compressed), with a
-//! `mesh_undecodable` warning. Why: the only pure-Rust decoder (`draco-oxide-decoder`) is an
-//! alpha release whose bitstream parser uses `unsafe` internally, and this importer parses
-//! untrusted uploads for a network service, where a memory-safety bug cannot be caught; it
-//! would serve 12 of the 177 shared files. Their clips stay usable as training data through the
-//! skeleton-only path (skins, IBMs and animations are not compressed), and a rig uploaded for
-//! serving needs its real mesh, so it gets a clear refusal instead.
+//! **KHR_draco_mesh_compression** primitives are decoded ([`draco`]: the pure-Rust, `unsafe`-free
+//! `draco-core` decoder under the importer's vertex and index limits, behind `catch_unwind`).
+//! A stream that does not decode is refused with [`ImportError::Draco`], which names the
+//! extension, the mesh, the primitive and the reason. With
+//! [`ImportOptions::skeleton_only_if_mesh_undecodable`] such a file imports instead as a
+//! skeleton-only rig (skins, inverse bind matrices and animations are never compressed), with a
+//! `mesh_undecodable` warning. [`ImportOptions::decode_draco`] switches decoding off, which
+//! reproduces the data of training runs made before the decoder (every Draco file
+//! skeleton-only).
 
 mod accessor;
 mod animation;
 mod container;
+mod draco;
 mod error;
 mod json;
 mod mesh;
@@ -79,6 +79,9 @@ pub struct ImportOptions {
     /// Import a file whose rig geometry cannot be decoded (Draco) as a skeleton-only rig, with
     /// a warning, instead of refusing it (default false). For dataset building.
     pub skeleton_only_if_mesh_undecodable: bool,
+    /// Decode `KHR_draco_mesh_compression` primitives (default true). Off, a Draco primitive
+    /// is undecodable: refused, or skeleton-only with the option above.
+    pub decode_draco: bool,
 }
 
 impl Default for ImportOptions {
@@ -92,6 +95,7 @@ impl Default for ImportOptions {
             max_frames_per_clip: 10_000,
             max_total_frames: 100_000,
             skeleton_only_if_mesh_undecodable: false,
+            decode_draco: true,
         }
     }
 }
@@ -123,6 +127,7 @@ pub fn import_rig(bytes: &[u8], name: &str, opts: &ImportOptions) -> Result<Rig,
     let limits = mesh::Limits {
         max_vertices: opts.max_vertices,
         max_indices: opts.max_vertices.saturating_mul(INDICES_PER_VERTEX),
+        decode_draco: opts.decode_draco,
     };
     let before = warnings.0.len();
     let geometry = match mesh::build(
@@ -137,13 +142,15 @@ pub fn import_rig(bytes: &[u8], name: &str, opts: &ImportOptions) -> Result<Rig,
     ) {
         Ok(g) => g,
         Err(ImportError::Draco {
-            mesh, primitive, ..
+            mesh,
+            primitive,
+            reason,
         }) if opts.skeleton_only_if_mesh_undecodable => {
             warnings.0.truncate(before);
             warnings.push(
                 "mesh_undecodable",
                 format!(
-                    "mesh {mesh} primitive {primitive} is KHR_draco_mesh_compression-compressed, which this importer does not decode; imported as a skeleton-only rig (every joint is a node)"
+                    "mesh {mesh} primitive {primitive} (KHR_draco_mesh_compression) was not decoded: {reason}; imported as a skeleton-only rig (every joint is a node)"
                 ),
             );
             mesh::Geometry {
