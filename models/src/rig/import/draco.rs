@@ -17,7 +17,9 @@
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
-use draco_core::{DataType, DecodeLimits, DecoderBuffer, Mesh as DracoMesh, MeshDecoder};
+use draco_core::{
+    DataType, DecodeLimits, DecoderBuffer, Mesh as DracoMesh, MeshDecoder, PointAttribute,
+};
 use serde_json::Value;
 
 use super::accessor;
@@ -157,15 +159,9 @@ impl Decoded<'_> {
         }
     }
 
-    /// Attribute `name` as `width` floats per vertex; `None` when the stream does not carry
-    /// it. Integers are scaled to [0, 1] (or [−1, 1]) when the stream's attribute or the
-    /// glTF accessor (`accessor_normalized`) says they are normalised.
-    pub(crate) fn f32s(
-        &self,
-        name: &str,
-        width: usize,
-        accessor_normalized: bool,
-    ) -> Result<Option<Vec<f32>>, ImportError> {
+    /// The stream's attribute for glTF attribute `name`, checked to have `width` components
+    /// and values; `None` when the stream does not carry it.
+    fn attribute(&self, name: &str, width: usize) -> Result<Option<&PointAttribute>, ImportError> {
         let Some(&id) = self.ext.attributes.get(name) else {
             return Ok(None);
         };
@@ -180,10 +176,24 @@ impl Decoded<'_> {
                 att.num_components()
             )));
         }
-        let n = self.mesh.num_points();
-        if n > 0 && att.size() == 0 {
+        if self.mesh.num_points() > 0 && att.size() == 0 {
             return Err(self.fail(format!("attributes.{name}: the attribute has no values")));
         }
+        Ok(Some(att))
+    }
+
+    /// Attribute `name` as `width` floats per vertex; `None` when the stream does not carry
+    /// it. Integers are scaled to [0, 1] (or [−1, 1]) when the stream's attribute or the
+    /// glTF accessor (`accessor_normalized`) says they are normalised.
+    pub(crate) fn f32s(
+        &self,
+        name: &str,
+        width: usize,
+        accessor_normalized: bool,
+    ) -> Result<Option<Vec<f32>>, ImportError> {
+        let Some(att) = self.attribute(name, width)? else {
+            return Ok(None);
+        };
         let scale = if att.normalized() || accessor_normalized {
             match att.data_type() {
                 DataType::Uint8 => Some((255.0, 0.0)),
@@ -195,7 +205,7 @@ impl Decoded<'_> {
         } else {
             None
         };
-        let mut v = att.read_f32s(n, width);
+        let mut v = att.read_f32s(self.mesh.num_points(), width);
         if let Some((max, floor)) = scale {
             v.iter_mut().for_each(|x| *x = (*x / max).max(floor));
         }
@@ -210,13 +220,14 @@ impl Decoded<'_> {
         Ok(Some(v))
     }
 
-    /// Attribute `name` as `width` unsigned integers per vertex (joint indices); `None` when
-    /// the stream does not carry it.
+    /// Attribute `name` as `width` unsigned integers per vertex (joint indices, never
+    /// normalised); `None` when the stream does not carry it.
     pub(crate) fn u32s(&self, name: &str, width: usize) -> Result<Option<Vec<u32>>, ImportError> {
-        let Some(v) = self.f32s(name, width, false)? else {
+        let Some(att) = self.attribute(name, width)? else {
             return Ok(None);
         };
-        v.into_iter()
+        att.read_f32s(self.mesh.num_points(), width)
+            .into_iter()
             .map(|x| {
                 // Joint indices are stored as integers, so the widened float is exact.
                 (x >= 0.0 && x.fract() == 0.0 && x <= u16::MAX as f32)
