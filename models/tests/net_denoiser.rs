@@ -320,6 +320,15 @@ fn every_variable_gets_a_gradient_with_self_conditioning() {
     every_variable_gets_a_gradient_with(cfg, None);
 }
 
+#[test]
+fn every_variable_gets_a_gradient_with_the_rigid_motion_head() {
+    let cfg = DenoiserConfig {
+        rigid_motion_scale: 0.12,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
 /// The loss goes through [`Denoiser::forward_train`]: with `dropout`, with masks of that
 /// rate; with a self-conditioning config, with a random previous estimate.
 fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {

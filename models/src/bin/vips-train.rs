@@ -159,6 +159,10 @@ struct Args {
     /// the training steps run a first pass to make one).
     #[arg(long)]
     self_condition: bool,
+    /// A whole-body rigid-motion head: one rotation and shift per pose, read from the pooled
+    /// tokens, turns the per-node prediction (`net::rigid`).
+    #[arg(long)]
+    rigid_motion: bool,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -314,6 +318,9 @@ fn main() -> anyhow::Result<()> {
     cfg.model.self_condition = args.self_condition;
     if args.bone_input {
         cfg.model.bone_input_scale = ds.sigma_p;
+    }
+    if args.rigid_motion {
+        cfg.model.rigid_motion_scale = ds.sigma_p;
     }
     cfg.model.root_links = if args.root_links == "siblings" {
         RootLinks::Siblings

@@ -64,6 +64,12 @@ pub struct DenoiserConfig {
     /// before the option existed.
     #[serde(default)]
     pub self_condition: bool,
+    /// When > 0, a whole-body rigid-motion head ([`super::rigid::RigidHead`]) turns and
+    /// shifts each row's predicted pose by one rotation and shift read from the pooled
+    /// tokens, and this is σ_P (the normalised length of one unit of x), as for
+    /// `bone_input_scale`. 0 turns it off (weights saved before it existed).
+    #[serde(default)]
+    pub rigid_motion_scale: f32,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -114,6 +120,7 @@ impl Default for DenoiserConfig {
             root_links: RootLinks::Separate,
             bone_input_scale: 0.0,
             self_condition: false,
+            rigid_motion_scale: 0.0,
         }
     }
 }
@@ -170,11 +177,14 @@ impl DenoiserConfig {
                 format!("{} must be finite and > 0", self.sigma_data),
             );
         }
-        if !(self.bone_input_scale.is_finite() && self.bone_input_scale >= 0.0) {
-            return bad(
-                "bone_input_scale",
-                format!("{} must be finite and ≥ 0", self.bone_input_scale),
-            );
+        // σ_P-valued switches: 0 is off, anything else must be a usable length.
+        for (field, v) in [
+            ("bone_input_scale", self.bone_input_scale),
+            ("rigid_motion_scale", self.rigid_motion_scale),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, format!("{v} must be finite and ≥ 0"));
+            }
         }
         if !(self.ln_eps.is_finite() && self.ln_eps > 0.0) {
             return bad("ln_eps", format!("{} must be finite and > 0", self.ln_eps));
@@ -210,7 +220,12 @@ impl DenoiserConfig {
             + 2 * 2 * d * f; // FFN
         let sc = if self.self_condition { 2 * 3 * d } else { 0 };
         let token = 2 * 3 * d + sc + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
-        j * token + 2 * (2 * tf * d + d * d)
+        let rigid = if self.rigid_motion_scale > 0.0 {
+            super::rigid::RigidHead::flops_per_pose(self.d_model)
+        } else {
+            0
+        };
+        j * token + 2 * (2 * tf * d + d * d) + rigid
     }
 
     /// Number of trainable scalars.
@@ -238,7 +253,12 @@ impl DenoiserConfig {
             + (d * self.ffn + self.ffn)
             + (self.ffn * d + d);
         let head = 2 * d + (d * d + d) + (d * 3 + 3);
-        input + features + bone + sc + time + self.layers * layer + head
+        let rigid = if self.rigid_motion_scale > 0.0 {
+            super::rigid::RigidHead::parameter_count(d)
+        } else {
+            0
+        };
+        input + features + bone + sc + time + self.layers * layer + head + rigid
     }
 }
 

@@ -13,6 +13,7 @@ use super::dropout::BranchDropout;
 use super::fast::{self, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops};
 use super::relations::RigCondition;
+use super::rigid::RigidHead;
 use crate::diffusion::Schedule;
 
 /// Most tokens per shard of a data-parallel fused forward (at least one row per shard):
@@ -170,7 +171,8 @@ impl PreparedRig {
 ///
 /// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `in_sc`,
 /// `time1`, `time2`,
-/// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`.
+/// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`, and with
+/// the rigid-motion head `rigid1`, `rigid2`.
 #[derive(Clone, Debug)]
 pub struct Denoiser {
     cfg: DenoiserConfig,
@@ -187,6 +189,8 @@ pub struct Denoiser {
     final_ln: LayerNorm,
     head1: Linear,
     head2: Linear,
+    /// The whole-body rigid-motion head, when the config turns it on.
+    rigid: Option<RigidHead>,
     /// `[1, time_freqs]`.
     freqs: Tensor,
     /// `[H, 1, H, 1]` identity for the block-diagonal relation projections.
@@ -246,6 +250,9 @@ impl Denoiser {
             final_ln: LayerNorm::new(vb.pp("final_ln"), d, cfg.ln_eps)?,
             head1: Linear::new(vb.pp("head1"), d, d)?,
             head2: Linear::new(vb.pp("head2"), d, 3)?,
+            rigid: (cfg.rigid_motion_scale > 0.0)
+                .then(|| RigidHead::new(vb.clone(), d, cfg.rigid_motion_scale))
+                .transpose()?,
             freqs: Tensor::from_vec(freqs, (1, cfg.time_freqs), &device)?,
             eye: Tensor::from_vec(eye, (h, 1, h, 1), &device)?,
             schedule: Arc::new(Schedule::cosine(cfg.timesteps)?),
@@ -506,7 +513,7 @@ impl Denoiser {
                         masks,
                     )?;
                 }
-                let h = self.final_ln.forward(&h, ops)?;
+                h = self.final_ln.forward(&h, ops)?;
                 let g = fast::gelu_differentiable(&self.head1.forward(&h)?)?;
                 self.head2.forward(&g)?
             }
@@ -515,7 +522,7 @@ impl Denoiser {
                 for layer in &self.layers {
                     h = layer.forward_fused(&h, dims, &rels, &self.eye)?;
                 }
-                let h = self.final_ln.forward(&h, ops)?;
+                h = self.final_ln.forward(&h, ops)?;
                 let g = self.head1.forward_fused(&h, None, true)?;
                 self.head2.forward_fused(&g, None, false)?
             }
@@ -524,6 +531,9 @@ impl Denoiser {
         let mut out = f.broadcast_mul(&c_out)?;
         if self.cfg.precondition {
             out = (out + x_t.broadcast_mul(&c_skip)?)?;
+        }
+        if let Some(rigid) = &self.rigid {
+            out = rigid.apply(rows, &h, &out, valid.as_ref())?;
         }
         if let Some(v) = valid {
             out = out.broadcast_mul(&v)?;

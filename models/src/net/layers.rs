@@ -54,6 +54,16 @@ impl Linear {
         })
     }
 
+    /// Like [`Linear::new`], but a freshly created weight is drawn from `init` (the bias
+    /// starts at zero); loaded weights ignore it.
+    pub fn with_init(vb: VarBuilder, inp: usize, out: usize, init: Init) -> Result<Self, NetError> {
+        Ok(Self {
+            weight: vb.get_with_hints((out, inp), "weight", init)?,
+            bias: vb.get_with_hints(out, "bias", Init::Const(0.0))?,
+            weight_t: OnceLock::new(),
+        })
+    }
+
     /// `[rows, in] → [rows, out]` on the fused kernel, plus `residual` (`[rows, out]`) if
     /// given, then GELU if `gelu`. No backward pass (see [`Ops`]).
     pub(crate) fn forward_fused(

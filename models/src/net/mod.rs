@@ -21,6 +21,7 @@ mod fast;
 pub mod init;
 pub mod layers;
 pub mod relations;
+pub mod rigid;
 pub mod weights;
 
 pub use config::{DenoiserConfig, MAX_NODES, ModelMeta, RootLinks};
