@@ -48,16 +48,23 @@ fn set(varmap: &candle_nn::VarMap, name: &str, value: Tensor) {
         .unwrap();
 }
 
-#[test]
-fn the_head_turns_and_shifts_the_whole_predicted_pose() {
+/// A model with the head (and its VarMap) and the same model without it. Seeded init draws
+/// each variable by name, so the two share every other weight.
+fn twins(seed: u64) -> (Denoiser, candle_nn::VarMap, Denoiser) {
     let with = rigid_config();
     let without = DenoiserConfig {
         rigid_motion_scale: 0.0,
         ..with.clone()
     };
-    // Seeded init draws each variable by name, so both models share every other weight.
-    let (turned, vm) = random_model(&with, 3);
-    let (plain, _) = random_model(&without, 3);
+    let (turned, vm) = random_model(&with, seed);
+    let (plain, _) = random_model(&without, seed);
+    (turned, vm, plain)
+}
+
+#[test]
+fn the_head_turns_and_shifts_the_whole_predicted_pose() {
+    let with = rigid_config();
+    let (turned, vm, plain) = twins(3);
     // A quarter turn about +Y (R e_x = −e_z) and a shift, whatever the tokens say.
     set(
         &vm,
@@ -109,12 +116,7 @@ fn the_head_turns_and_shifts_the_whole_predicted_pose() {
 #[test]
 fn a_fresh_head_is_nearly_the_identity_and_fused_agrees_with_differentiable() {
     let with = rigid_config();
-    let without = DenoiserConfig {
-        rigid_motion_scale: 0.0,
-        ..with.clone()
-    };
-    let (turned, _) = random_model(&with, 8);
-    let (plain, _) = random_model(&without, 8);
+    let (turned, _, plain) = twins(8);
     let cond = random_rig(9, with.feature_dim, 9);
     let (p, q) = (
         turned.prepare(&cond).unwrap(),
