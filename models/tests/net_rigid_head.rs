@@ -1,6 +1,7 @@
 //! The whole-body rigid-motion head (`net::rigid`): it moves every node of a row by one
 //! rotation about the rest centroid and one shift, leaves padding alone, survives a save and
-//! load, and old configs without it load as before.
+//! load, its gain scales (and at 0 removes) its motion, and old configs without it load as
+//! before.
 
 mod net_common;
 
@@ -116,7 +117,7 @@ fn the_head_turns_and_shifts_the_whole_predicted_pose() {
 #[test]
 fn a_fresh_head_is_nearly_the_identity_and_fused_agrees_with_differentiable() {
     let with = rigid_config();
-    let (turned, _, plain) = twins(8);
+    let (mut turned, _, mut plain) = twins(8);
     let cond = random_rig(9, with.feature_dim, 9);
     let (p, q) = (
         turned.prepare(&cond).unwrap(),
@@ -145,6 +146,22 @@ fn a_fresh_head_is_nearly_the_identity_and_fused_agrees_with_differentiable() {
         moved > 0.0 && moved < 0.1,
         "fresh head moved the output by {moved}"
     );
+
+    // Gain 0 switches the head's motion off: the head-free model's output, to rounding.
+    turned.set_rigid_gain(0.0).unwrap();
+    let off = flat(
+        turned
+            .forward_with(&[&p, &p], &x, &t, None, Ops::Differentiable)
+            .unwrap(),
+    );
+    let diff = max_abs_diff(&off, &base);
+    assert!(diff < 1e-5, "gain 0 differs from no head by {diff}");
+    for bad in [-0.5, 5.0, f32::NAN] {
+        let e = turned.set_rigid_gain(bad).unwrap_err().to_string();
+        assert!(e.contains("rigid_gain"), "{bad}: {e}");
+    }
+    let e = plain.set_rigid_gain(1.0).unwrap_err().to_string();
+    assert!(e.contains("no rigid-motion head"), "{e}");
 }
 
 #[test]

@@ -287,6 +287,18 @@ impl Denoiser {
         self.ops = ops;
     }
 
+    /// Scales the rigid-motion head's predicted motion by `gain` ([`RigidHead::set_gain`]).
+    /// Refuses a model without the head.
+    pub fn set_rigid_gain(&mut self, gain: f32) -> Result<(), NetError> {
+        match self.rigid.as_mut() {
+            Some(r) => r.set_gain(gain),
+            None => Err(NetError::Input {
+                field: "rigid_gain",
+                msg: "the model has no rigid-motion head".into(),
+            }),
+        }
+    }
+
     /// Computes the per-rig cache. Differentiable: under a `VarMap`, gradients flow from a
     /// later forward into e_P and e_F through it, so a trainer may call this per batch.
     pub fn prepare(&self, cond: &RigCondition) -> Result<PreparedRig, NetError> {

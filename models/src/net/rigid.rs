@@ -34,6 +34,9 @@ pub struct RigidHead {
     out: Linear,
     /// σ_P: the normalised length of one unit of x.
     scale: f32,
+    /// Sampling-time multiplier of the predicted motion (1 as trained; see
+    /// [`RigidHead::set_gain`]).
+    gain: f32,
 }
 
 impl RigidHead {
@@ -52,7 +55,24 @@ impl RigidHead {
                 },
             )?,
             scale,
+            gain: 1.0,
         })
+    }
+
+    /// Scales the predicted motion (the rotation's offset from the identity in the 6-D form,
+    /// and the shift) by `gain` from now on: 0 switches the head's motion off, 1 is the
+    /// trained head, above 1 exaggerates whole-body moves. A sampling-time diagnostic of how
+    /// much whole-body motion the head carries; refuses a gain that is not finite or lies
+    /// outside [0, 4].
+    pub fn set_gain(&mut self, gain: f32) -> Result<(), NetError> {
+        if !(gain.is_finite() && (0.0..=4.0).contains(&gain)) {
+            return Err(NetError::Input {
+                field: "rigid_gain",
+                msg: format!("{gain} is not in [0, 4]"),
+            });
+        }
+        self.gain = gain;
+        Ok(())
     }
 
     /// Number of trainable scalars of a head over tokens of width `d`.
@@ -89,7 +109,10 @@ impl RigidHead {
         };
         let pooled = summed.broadcast_div(&counts)?;
         let g = super::fast::gelu_differentiable(&self.hidden.forward(&pooled)?)?;
-        let motion = self.out.forward(&g)?;
+        let mut motion = self.out.forward(&g)?;
+        if self.gain != 1.0 {
+            motion = (motion * f64::from(self.gain))?;
+        }
         let rt = rotation_transposed(&motion.narrow(1, 0, 6)?)?;
         let shift = motion.narrow(1, 6, 3)?.unsqueeze(1)?;
         let arm = centred_rest(rows, jmax, self.scale, h.device())?;
