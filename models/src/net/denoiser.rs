@@ -64,6 +64,9 @@ pub struct PreparedRig {
     parents: Vec<Option<usize>>,
     /// The rig's constants of the bone input, when the model has one.
     bones: Option<BoneConsts>,
+    /// The rest lever arms of the rigid-motion head ([`super::rigid::rest_arms`]), when the
+    /// model has one.
+    rigid_arms: Option<Vec<[f32; 3]>>,
 }
 
 /// The per-rig constants of [`Denoiser::bone_inputs`], computed once by
@@ -130,6 +133,11 @@ impl PreparedRig {
     /// Normalised rest positions (used by the bone-length guidance term).
     pub fn rest(&self) -> &[[f32; 3]] {
         &self.rest
+    }
+
+    /// The rest lever arms of the rigid-motion head, when the preparing model has one.
+    pub(crate) fn rigid_arms(&self) -> Option<&[[f32; 3]]> {
+        self.rigid_arms.as_deref()
     }
 
     /// Parent of every node.
@@ -251,7 +259,7 @@ impl Denoiser {
             head1: Linear::new(vb.pp("head1"), d, d)?,
             head2: Linear::new(vb.pp("head2"), d, 3)?,
             rigid: (cfg.rigid_motion_scale > 0.0)
-                .then(|| RigidHead::new(vb.clone(), d, cfg.rigid_motion_scale))
+                .then(|| RigidHead::new(vb.clone(), d))
                 .transpose()?,
             freqs: Tensor::from_vec(freqs, (1, cfg.time_freqs), &device)?,
             eye: Tensor::from_vec(eye, (h, 1, h, 1), &device)?,
@@ -339,6 +347,8 @@ impl Denoiser {
             parents: cond.parents().to_vec(),
             bones: (self.cfg.bone_input_scale > 0.0)
                 .then(|| BoneConsts::new(cond.rest(), cond.parents(), self.cfg.bone_input_scale)),
+            rigid_arms: (self.cfg.rigid_motion_scale > 0.0)
+                .then(|| super::rigid::rest_arms(cond.rest(), self.cfg.rigid_motion_scale)),
         })
     }
 

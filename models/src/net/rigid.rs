@@ -32,17 +32,14 @@ const INIT_STD: f64 = 1e-3;
 pub struct RigidHead {
     hidden: Linear,
     out: Linear,
-    /// σ_P: the normalised length of one unit of x.
-    scale: f32,
     /// Sampling-time multiplier of the predicted motion (1 as trained; see
     /// [`RigidHead::set_gain`]).
     gain: f32,
 }
 
 impl RigidHead {
-    /// Loads (or creates) the head's weights under `vb` for tokens of width `d`; `scale` is
-    /// σ_P.
-    pub fn new(vb: VarBuilder, d: usize, scale: f32) -> Result<Self, NetError> {
+    /// Loads (or creates) the head's weights under `vb` for tokens of width `d`.
+    pub fn new(vb: VarBuilder, d: usize) -> Result<Self, NetError> {
         Ok(Self {
             hidden: Linear::new(vb.pp("rigid1"), d, d)?,
             out: Linear::with_init(
@@ -54,7 +51,6 @@ impl RigidHead {
                     stdev: INIT_STD,
                 },
             )?,
-            scale,
             gain: 1.0,
         })
     }
@@ -115,7 +111,7 @@ impl RigidHead {
         }
         let rt = rotation_transposed(&motion.narrow(1, 0, 6)?)?;
         let shift = motion.narrow(1, 6, 3)?.unsqueeze(1)?;
-        let arm = centred_rest(rows, jmax, self.scale, h.device())?;
+        let arm = centred_rest(rows, jmax, h.device())?;
         // x' = (arm + x0)·Rᵀ − arm + t, all in units of σ_P: the rotation turns the whole
         // predicted pose about the rest centroid.
         let turned = (&arm + x0)?.matmul(&rt)?;
@@ -153,32 +149,37 @@ fn cross(a: &Tensor, b: &Tensor) -> Result<Tensor, NetError> {
     Ok(Tensor::cat(&[x, y, z], 1)?)
 }
 
-/// Every node's rest position minus its rig's rest centroid, in units of σ_P (`[B, J, 3]`;
-/// zeros on padding).
+/// Every node's rest position minus the rest centroid, in units of σ_P (`scale`): the lever
+/// arms the head's rotation turns. A per-rig constant, computed once by
+/// [`super::Denoiser::prepare`].
+pub(crate) fn rest_arms(rest: &[[f32; 3]], scale: f32) -> Vec<[f32; 3]> {
+    let n = rest.len();
+    let inv = 1.0 / scale.max(1e-6);
+    let mut c = [0f32; 3];
+    for p in rest {
+        for k in 0..3 {
+            c[k] += p[k] / n as f32;
+        }
+    }
+    rest.iter()
+        .map(|p| std::array::from_fn(|k| (p[k] - c[k]) * inv))
+        .collect()
+}
+
+/// The rows' [`rest_arms`] as one `[B, J, 3]` tensor (zeros on padding).
 fn centred_rest(
     rows: &[&PreparedRig],
     jmax: usize,
-    scale: f32,
     device: &candle_core::Device,
 ) -> Result<Tensor, NetError> {
     let mut arm = vec![0f32; rows.len() * jmax * 3];
-    let inv = 1.0 / scale.max(1e-6);
     for (i, r) in rows.iter().enumerate() {
-        let rest = r.rest();
-        let n = rest.len().min(jmax);
-        if n == 0 {
-            continue;
-        }
-        let mut c = [0f32; 3];
-        for p in &rest[..n] {
-            for k in 0..3 {
-                c[k] += p[k] / n as f32;
-            }
-        }
-        for (j, p) in rest[..n].iter().enumerate() {
-            for k in 0..3 {
-                arm[(i * jmax + j) * 3 + k] = (p[k] - c[k]) * inv;
-            }
+        let arms = r.rigid_arms().ok_or_else(|| NetError::Input {
+            field: "rows",
+            msg: "a rig was prepared by a model without the rigid-motion head".into(),
+        })?;
+        for (j, a) in arms.iter().take(jmax).enumerate() {
+            arm[(i * jmax + j) * 3..][..3].copy_from_slice(a);
         }
     }
     Ok(Tensor::from_vec(arm, (rows.len(), jmax, 3), device)?)
