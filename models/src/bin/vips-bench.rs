@@ -162,6 +162,16 @@ struct Rate {
     per_cpu: f64,
 }
 
+/// `part` as a whole percentage of `whole`, or a dash where there is no reference rate
+/// (`--gemm 0` skips the GEMM measurement).
+fn percent_of(part: f64, whole: f64) -> String {
+    if whole.is_finite() && whole > 0.0 {
+        format!("{:.0}%", 100.0 * part / whole)
+    } else {
+        "—".to_string()
+    }
+}
+
 fn gemm_rate(m: usize, k: usize, n: usize, repeats: usize) -> Result<Rate> {
     let dev = Device::Cpu;
     let a = Tensor::ones((m, k), DType::F32, &dev)?.affine(0.5, 0.1)?;
@@ -314,17 +324,21 @@ fn main() -> Result<()> {
             gemm_rate(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?,
         )
     };
-    println!(
-        "candle f32 GEMM {g}³: {:.1} GFLOP/s wall (best), {:.1} GFLOP per CPU-s; \
+    if args.gemm == 0 {
+        println!("GEMM reference skipped (--gemm 0): the % GEMM columns are left empty");
+    } else {
+        println!(
+            "candle f32 GEMM {g}³: {:.1} GFLOP/s wall (best), {:.1} GFLOP per CPU-s; \
          FFN shape [{tokens}×{d}]·[{d}×{f}]: {:.1} GFLOP/s wall, {:.1} per CPU-s",
-        peak.wall,
-        peak.per_cpu,
-        ffn_shape.wall,
-        ffn_shape.per_cpu,
-        g = args.gemm,
-        d = cfg.d_model,
-        f = cfg.ffn,
-    );
+            peak.wall,
+            peak.per_cpu,
+            ffn_shape.wall,
+            ffn_shape.per_cpu,
+            g = args.gemm,
+            d = cfg.d_model,
+            f = cfg.ffn,
+        );
+    }
 
     let run = |rows: usize, sampler: Sampler| -> Result<Stats> {
         time(args.repeats, || {
@@ -354,14 +368,14 @@ fn main() -> Result<()> {
         let wall = flop / s.median / 1e9;
         let per_cpu = flop / s.cpu / 1e9;
         format!(
-            "| {first} | {:.4} | {:.4}–{:.4} | {:.2} | {:.1} | {wall:.1} | {:.0}% | {:.0}% |",
+            "| {first} | {:.4} | {:.4}–{:.4} | {:.2} | {:.1} | {wall:.1} | {} | {} |",
             s.median,
             s.min,
             s.max,
             s.cpu,
             poses as f64 / s.median,
-            100.0 * wall / peak.wall,
-            100.0 * per_cpu / peak.per_cpu,
+            percent_of(wall, peak.wall),
+            percent_of(per_cpu, peak.per_cpu),
         )
     };
     let header =
