@@ -306,30 +306,19 @@ fn main() -> Result<()> {
     );
 
     let tokens = 32 * args.joints;
-    let nan = Rate {
-        wall: f64::NAN,
-        per_cpu: f64::NAN,
-    };
-    let (peak, ffn_shape) = if args.gemm == 0 {
-        (
-            nan,
-            Rate {
-                wall: f64::NAN,
-                per_cpu: f64::NAN,
-            },
-        )
-    } else {
-        (
-            gemm_rate(args.gemm, args.gemm, args.gemm, args.repeats)?,
-            gemm_rate(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?,
-        )
-    };
-    if args.gemm == 0 {
+    // The reference rate for the % GEMM columns; NaN (printed as a dash) when skipped.
+    let peak = if args.gemm == 0 {
         println!("GEMM reference skipped (--gemm 0): the % GEMM columns are left empty");
+        Rate {
+            wall: f64::NAN,
+            per_cpu: f64::NAN,
+        }
     } else {
+        let peak = gemm_rate(args.gemm, args.gemm, args.gemm, args.repeats)?;
+        let ffn_shape = gemm_rate(tokens, cfg.d_model, cfg.ffn, args.repeats.max(5))?;
         println!(
             "candle f32 GEMM {g}³: {:.1} GFLOP/s wall (best), {:.1} GFLOP per CPU-s; \
-         FFN shape [{tokens}×{d}]·[{d}×{f}]: {:.1} GFLOP/s wall, {:.1} per CPU-s",
+             FFN shape [{tokens}×{d}]·[{d}×{f}]: {:.1} GFLOP/s wall, {:.1} per CPU-s",
             peak.wall,
             peak.per_cpu,
             ffn_shape.wall,
@@ -338,7 +327,8 @@ fn main() -> Result<()> {
             d = cfg.d_model,
             f = cfg.ffn,
         );
-    }
+        peak
+    };
 
     let run = |rows: usize, sampler: Sampler| -> Result<Stats> {
         time(args.repeats, || {
