@@ -5,30 +5,11 @@ mod net_common;
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
     BranchDropout, Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig,
-    RigCondition, RootLinks, weights,
+    RelationKinds, RigCondition, RootLinks, weights,
 };
-use net_common::{max_abs_diff, random_model, random_rig, small_config};
-use rand::{Rng, SeedableRng};
+use net_common::{max_abs_diff, noisy_batch as batch, random_model, random_rig, small_config};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-fn batch(rows: &[&PreparedRig], jmax: usize, seed: u64) -> (Tensor, Tensor) {
-    let dev = Device::Cpu;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut v: Vec<f32> = (0..rows.len() * jmax * 3)
-        .map(|_| rng.random_range(-1.5f32..1.5))
-        .collect();
-    // Zero the padding, as the engine does.
-    for (b, r) in rows.iter().enumerate() {
-        for j in r.len()..jmax {
-            v[(b * jmax + j) * 3..][..3].fill(0.0);
-        }
-    }
-    let x = Tensor::from_vec(v, (rows.len(), jmax, 3), &dev).unwrap();
-    let t: Vec<f32> = (0..rows.len())
-        .map(|i| ((i * 37 + 11) % 100) as f32)
-        .collect();
-    (x, Tensor::from_vec(t, rows.len(), &dev).unwrap())
-}
 
 #[test]
 fn relations_follow_the_documented_rules() {
@@ -63,7 +44,9 @@ fn relations_follow_the_documented_rules() {
     );
     assert_eq!(c.edge(8, 0), None);
     // Two ones per pair in the tables.
-    let (q, k) = c.relation_tables(5, RootLinks::Separate).unwrap();
+    let (q, k) = c
+        .relation_tables(RelationKinds::topological(5, RootLinks::Separate))
+        .unwrap();
     assert_eq!(q.dims(), &[8, 12, 8]);
     let sums: Vec<f32> = q.sum(1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
     assert!(sums.iter().all(|&s| s == 2.0));

@@ -130,6 +130,10 @@ struct Args {
     /// `siblings` (roots as siblings under one virtual root).
     #[arg(long, default_value = "separate", value_parser = ["separate", "siblings"])]
     root_links: String,
+    /// Rest-distance relation buckets in the attention (0 = off; up to 16): every node pair
+    /// also gets a class for how far apart its two rest positions are.
+    #[arg(long, default_value_t = 0)]
+    spatial_buckets: usize,
     /// Share of rows trained at the lowest noise levels (`--low-t-levels` of them) rather
     /// than at a uniform level.
     #[arg(long, default_value_t = 0.0)]
@@ -322,6 +326,7 @@ fn main() -> anyhow::Result<()> {
     if args.rigid_motion {
         cfg.model.rigid_motion_scale = ds.sigma_p;
     }
+    cfg.model.spatial_buckets = args.spatial_buckets;
     cfg.model.root_links = if args.root_links == "siblings" {
         RootLinks::Siblings
     } else {

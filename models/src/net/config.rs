@@ -70,6 +70,11 @@ pub struct DenoiserConfig {
     /// `bone_input_scale`. 0 turns it off (weights saved before it existed).
     #[serde(default)]
     pub rigid_motion_scale: f32,
+    /// When > 0, every node pair also gets a relation class for the distance between its two
+    /// rest positions, in this many doubling buckets ([`super::relations::RelationKinds`]).
+    /// 0 (weights saved before the option existed) keeps the topological relations only.
+    #[serde(default)]
+    pub spatial_buckets: usize,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -121,6 +126,7 @@ impl Default for DenoiserConfig {
             bone_input_scale: 0.0,
             self_condition: false,
             rigid_motion_scale: 0.0,
+            spatial_buckets: 0,
         }
     }
 }
@@ -189,13 +195,29 @@ impl DenoiserConfig {
         if !(self.ln_eps.is_finite() && self.ln_eps > 0.0) {
             return bad("ln_eps", format!("{} must be finite and > 0", self.ln_eps));
         }
+        let most = super::relations::MAX_SPATIAL_BUCKETS;
+        if self.spatial_buckets > most {
+            return bad(
+                "spatial_buckets",
+                format!("{} is not in 0..={most}", self.spatial_buckets),
+            );
+        }
         Ok(())
     }
 
-    /// Number of relation classes per node pair: hop distances `0..=max_hops` followed by the
-    /// six edge types.
+    /// The relation classes the attention reads for every node pair.
+    pub fn relation_kinds(&self) -> super::relations::RelationKinds {
+        super::relations::RelationKinds {
+            max_hops: self.max_hops,
+            links: self.root_links,
+            spatial_buckets: self.spatial_buckets,
+        }
+    }
+
+    /// Number of relation classes per node pair: hop distances `0..=max_hops`, the six edge
+    /// types, then the rest-distance buckets.
     pub fn relation_classes(&self) -> usize {
-        self.max_hops + 1 + super::relations::EdgeType::COUNT
+        self.relation_kinds().count()
     }
 
     /// Matrix-product FLOPs (2·m·n·k per product, multiply and add counted separately) of one

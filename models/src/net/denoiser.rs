@@ -334,15 +334,15 @@ impl Denoiser {
         if let Some(in_f) = &self.in_f {
             token = (token + in_f.forward(cond.features_tensor())?)?;
         }
-        let links = self.cfg.root_links;
-        let (rel_query, rel_key) = cond.relation_tables(self.cfg.max_hops, links)?;
-        let classes = cond.relation_index(self.cfg.max_hops, links)?;
+        let kinds = self.cfg.relation_kinds();
+        let (rel_query, rel_key) = cond.relation_tables(kinds)?;
+        let classes = cond.relation_index(kinds)?;
         Ok(PreparedRig {
             n,
             token,
             rel_query,
             rel_key,
-            rel_index: Arc::new(RelIndex::new(n, self.cfg.relation_classes(), classes)?),
+            rel_index: Arc::new(RelIndex::new(n, kinds.count(), &classes, kinds.per_pair())?),
             rest: cond.rest().to_vec(),
             parents: cond.parents().to_vec(),
             bones: (self.cfg.bone_input_scale > 0.0)

@@ -27,7 +27,8 @@ const PAR_MIN: usize = 1 << 15;
 
 /// The relation classes of every ordered node pair of one rig, as the one-hot table the
 /// attention kernel multiplies by: `onehot[(i·R + c)·npad + j]` = how many of the pair
-/// (i, j)'s two classes (hop class, edge class) equal c (0, 1 or 2), zero for `j ≥ n`.
+/// (i, j)'s classes (hop class, edge class, and the distance class when the model has it)
+/// equal c, zero for `j ≥ n`.
 /// Rows are padded to `npad`, a multiple of 16, so every vector width reads whole blocks.
 #[derive(Debug)]
 pub(crate) struct RelIndex {
@@ -38,13 +39,17 @@ pub(crate) struct RelIndex {
 }
 
 impl RelIndex {
-    /// Builds the table from the n² pairs' `[hop class, edge class]`, checking that there
-    /// are n² pairs and every class is below `relations`.
-    pub(crate) fn new(n: usize, relations: usize, classes: Vec<[u8; 2]>) -> Result<Self, NetError> {
-        let ok = classes.len() == n * n
-            && classes
-                .iter()
-                .all(|c| usize::from(c[0]) < relations && usize::from(c[1]) < relations);
+    /// Builds the table from the n² pairs' classes, `per_pair` of them per pair in row-major
+    /// pair order, checking that there are n² pairs and every class is below `relations`.
+    pub(crate) fn new(
+        n: usize,
+        relations: usize,
+        classes: &[u8],
+        per_pair: usize,
+    ) -> Result<Self, NetError> {
+        let ok = per_pair > 0
+            && classes.len() == n * n * per_pair
+            && classes.iter().all(|&c| usize::from(c) < relations);
         if !ok {
             return Err(NetError::Input {
                 field: "relations",
@@ -55,7 +60,7 @@ impl RelIndex {
         }
         let npad = n.div_ceil(16) * 16;
         let mut onehot = vec![0f32; n * relations * npad];
-        for (pair, c) in classes.iter().enumerate() {
+        for (pair, c) in classes.chunks_exact(per_pair).enumerate() {
             let (i, j) = (pair / n, pair % n);
             for &class in c {
                 onehot[(i * relations + usize::from(class)) * npad + j] += 1.0;
@@ -1227,10 +1232,10 @@ mod tests {
             };
             let width = 3 * heads * dh + 2 * heads * r;
             let p = values(n * width, 7);
-            let classes = (0..n * n)
-                .map(|i| [(i % r) as u8, ((i / 3) % r) as u8])
+            let classes: Vec<u8> = (0..n * n)
+                .flat_map(|i| [(i % r) as u8, ((i / 3) % r) as u8])
                 .collect();
-            let rel = RelIndex::new(n, r, classes).unwrap();
+            let rel = RelIndex::new(n, r, &classes, 2).unwrap();
             let run = |f: fn(AttnDims, &RelIndex, &[f32], &mut [f32])| {
                 let mut out = vec![0f32; n * heads * dh];
                 f(dims, &rel, &p, &mut out);

@@ -28,7 +28,7 @@ pub use config::{DenoiserConfig, MAX_NODES, ModelMeta, RootLinks};
 pub use denoiser::{Denoiser, PreparedRig};
 pub use dropout::BranchDropout;
 pub use layers::Ops;
-pub use relations::{EdgeType, RigCondition};
+pub use relations::{EdgeType, RelationKinds, RigCondition, spatial_bucket};
 pub use weights::{LoadedModel, ModelCard};
 
 /// The compute threads the kernels use: `RAYON_NUM_THREADS`, else the physical cores, as read

@@ -1,5 +1,6 @@
-//! Rig conditioning: rest positions, node features and the pairwise topology relations that
-//! the graph attention consumes (AnyTop / GRPE: hop distance and edge type).
+//! Rig conditioning: rest positions, node features and the pairwise relations that the graph
+//! attention consumes (AnyTop / GRPE: hop distance and edge type; optionally a bucket of the
+//! pair's rest-pose distance, [`RelationKinds::spatial_buckets`]).
 
 use candle_core::{Device, Tensor};
 
@@ -36,6 +37,67 @@ pub enum EdgeType {
 impl EdgeType {
     /// Number of edge types.
     pub const COUNT: usize = 6;
+}
+
+/// Upper edge of the first rest-distance bucket, in normalised units (bbox diagonal 1); each
+/// further edge doubles it ([`spatial_bucket`]).
+pub const SPATIAL_FIRST_EDGE: f32 = 0.02;
+
+/// Most rest-distance buckets a model may ask for: 16 doubling edges from 0.02 pass any
+/// distance inside a unit-diagonal box many times over.
+pub const MAX_SPATIAL_BUCKETS: usize = 16;
+
+/// The rest-distance bucket of a node pair `distance` apart, out of `buckets`: the number of
+/// edges `SPATIAL_FIRST_EDGE·2^k` (k = 0..buckets−1) at or below it, so 0 is "within 0.02"
+/// and `buckets − 1` is everything past the last edge.
+pub fn spatial_bucket(distance: f32, buckets: usize) -> usize {
+    let mut edge = SPATIAL_FIRST_EDGE;
+    let mut bucket = 0;
+    while bucket + 1 < buckets && distance >= edge {
+        bucket += 1;
+        edge *= 2.0;
+    }
+    bucket
+}
+
+/// Which relation classes the attention reads for every ordered node pair (i, j): its hop
+/// distance clipped at `max_hops` (classes `0..=max_hops`), its edge type (the next
+/// [`EdgeType::COUNT`]) and, when `spatial_buckets > 0`, the bucket of the distance between
+/// the two rest positions ([`spatial_bucket`], the last `spatial_buckets` classes).
+///
+/// Why the distance: hops see only the hierarchy, and some rigs hang bones that move
+/// together far apart in it (IK foot bones under the root sit on the leg's end, 1 hop from the
+/// root and many from the leg). Nearness in the rest pose is the same kind of fact on every
+/// skeleton.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RelationKinds {
+    /// Hop distances are clipped here.
+    pub max_hops: usize,
+    /// How the trees of a forest relate.
+    pub links: RootLinks,
+    /// Number of rest-distance buckets; 0 leaves the distance out.
+    pub spatial_buckets: usize,
+}
+
+impl RelationKinds {
+    /// Hop distance and edge type only (every model before the distance existed).
+    pub fn topological(max_hops: usize, links: RootLinks) -> Self {
+        Self {
+            max_hops,
+            links,
+            spatial_buckets: 0,
+        }
+    }
+
+    /// Number of relation classes R.
+    pub fn count(&self) -> usize {
+        self.max_hops + 1 + EdgeType::COUNT + self.spatial_buckets
+    }
+
+    /// Classes per pair: 2, or 3 with the distance.
+    pub fn per_pair(&self) -> usize {
+        if self.spatial_buckets > 0 { 3 } else { 2 }
+    }
 }
 
 /// Everything the denoiser needs to know about one rig, in normalised units, independent of
@@ -232,10 +294,20 @@ impl RigCondition {
         (hop.min(max_hops), edge)
     }
 
-    /// The two relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type]`.
-    fn classes(&self, i: usize, j: usize, max_hops: usize, links: RootLinks) -> [usize; 2] {
-        let (hop, edge) = self.pair(i, j, max_hops, links);
-        [hop, max_hops + 1 + edge as usize]
+    /// The relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type, distance
+    /// class]`; only the first [`RelationKinds::per_pair`] are meaningful (the third is 0
+    /// without the distance).
+    fn classes(&self, i: usize, j: usize, kinds: RelationKinds) -> [usize; 3] {
+        let (hop, edge) = self.pair(i, j, kinds.max_hops, kinds.links);
+        let topo = kinds.max_hops + 1 + EdgeType::COUNT;
+        let spatial = if kinds.spatial_buckets > 0 {
+            let (a, b) = (self.rest[i], self.rest[j]);
+            let d2: f32 = (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum();
+            topo + spatial_bucket(d2.sqrt(), kinds.spatial_buckets)
+        } else {
+            0
+        };
+        [hop, kinds.max_hops + 1 + edge as usize, spatial]
     }
 
     /// Hop distance and edge type of (i, j) under `links`, the hop clipped at `max_hops`.
@@ -251,23 +323,20 @@ impl RigCondition {
         Some(self.pair(i, j, max_hops, links))
     }
 
-    /// The relation one-hot tables for the attention, each `[n, R, n]` with
-    /// R = `max_hops + 1 + 6` classes (hop one-hot, then edge-type one-hot; every pair has
-    /// exactly two ones):
+    /// The relation multi-hot tables for the attention, each `[n, R, n]` with
+    /// R = [`RelationKinds::count`] classes (hop one-hot, edge-type one-hot, then the
+    /// distance one-hot when present; every pair has exactly [`RelationKinds::per_pair`]
+    /// ones):
     /// - `query[i, r, j]` = 1 when pair (i, j) has class r (used as a batch over i);
     /// - `key[j, r, i]`   = 1 when pair (i, j) has class r (used as a batch over j).
-    pub fn relation_tables(
-        &self,
-        max_hops: usize,
-        links: RootLinks,
-    ) -> Result<(Tensor, Tensor), NetError> {
+    pub fn relation_tables(&self, kinds: RelationKinds) -> Result<(Tensor, Tensor), NetError> {
         let n = self.n;
-        let r = max_hops + 1 + EdgeType::COUNT;
+        let r = kinds.count();
         let mut q = vec![0f32; n * r * n];
         let mut k = vec![0f32; n * r * n];
         for i in 0..n {
             for j in 0..n {
-                for c in self.classes(i, j, max_hops, links) {
+                for &c in &self.classes(i, j, kinds)[..kinds.per_pair()] {
                     q[(i * r + c) * n + j] = 1.0;
                     k[(j * r + c) * n + i] = 1.0;
                 }
@@ -283,23 +352,27 @@ impl RigCondition {
 
 impl RigCondition {
     /// The relation classes of every pair as indices into the R relation embeddings,
-    /// row-major n×n: `[hop class, max_hops + 1 + edge type]` (what the fused attention reads
+    /// row-major n×n, [`RelationKinds::per_pair`] per pair (what the fused attention reads
     /// instead of the one-hot tables).
-    pub(crate) fn relation_index(
-        &self,
-        max_hops: usize,
-        links: RootLinks,
-    ) -> Result<Vec<[u8; 2]>, NetError> {
-        if max_hops + 1 + EdgeType::COUNT > usize::from(u8::MAX) {
+    pub(crate) fn relation_index(&self, kinds: RelationKinds) -> Result<Vec<u8>, NetError> {
+        if kinds.count() > usize::from(u8::MAX) {
             return Err(NetError::Config {
                 field: "max_hops",
-                msg: format!("{max_hops} is too large"),
+                msg: format!("{} relation classes are too many", kinds.count()),
             });
         }
         let n = self.n;
-        Ok((0..n * n)
-            .map(|p| self.classes(p / n, p % n, max_hops, links).map(|c| c as u8))
-            .collect())
+        let per = kinds.per_pair();
+        let mut out = Vec::with_capacity(n * n * per);
+        for p in 0..n * n {
+            // Classes are below 255, checked above.
+            out.extend(
+                self.classes(p / n, p % n, kinds)[..per]
+                    .iter()
+                    .map(|&c| c as u8),
+            );
+        }
+        Ok(out)
     }
 }
 

@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition};
 use rand::{Rng, SeedableRng};
@@ -86,4 +86,25 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 /// Root mean square.
 pub fn rms(a: &[f32]) -> f32 {
     (a.iter().map(|v| v * v).sum::<f32>() / a.len() as f32).sqrt()
+}
+
+/// A batch of random noisy poses for `rows` padded to `jmax` nodes (padding zeroed, as the
+/// engine does), with per-row timesteps spread over 0..100.
+pub fn noisy_batch(rows: &[&PreparedRig], jmax: usize, seed: u64) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v: Vec<f32> = (0..rows.len() * jmax * 3)
+        .map(|_| rng.random_range(-1.5f32..1.5))
+        .collect();
+    // Zero the padding, as the engine does.
+    for (b, r) in rows.iter().enumerate() {
+        for j in r.len()..jmax {
+            v[(b * jmax + j) * 3..][..3].fill(0.0);
+        }
+    }
+    let x = Tensor::from_vec(v, (rows.len(), jmax, 3), &dev).unwrap();
+    let t: Vec<f32> = (0..rows.len())
+        .map(|i| ((i * 37 + 11) % 100) as f32)
+        .collect();
+    (x, Tensor::from_vec(t, rows.len(), &dev).unwrap())
 }
