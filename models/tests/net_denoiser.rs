@@ -7,7 +7,10 @@ use models::net::{
     BranchDropout, Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig,
     RelationKinds, RigCondition, RootLinks, weights,
 };
-use net_common::{max_abs_diff, noisy_batch as batch, random_model, random_rig, small_config};
+use net_common::{
+    assert_fused_matches_differentiable, max_abs_diff, noisy_batch as batch, random_model,
+    random_rig, small_config,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -167,21 +170,7 @@ fn forward_shapes_padding_and_input_errors() {
 
 #[test]
 fn fused_and_differentiable_ops_agree() {
-    let cfg = small_config();
-    let (model, _vm) = random_model(&cfg, 7);
-    let a = model.prepare(&random_rig(6, cfg.feature_dim, 8)).unwrap();
-    let b = model.prepare(&random_rig(11, cfg.feature_dim, 9)).unwrap();
-    for rows in [vec![&a, &a], vec![&a, &b, &b]] {
-        let (x, t) = batch(&rows, 11, 10);
-        let f = model.forward_with(&rows, &x, &t, None, Ops::Fused).unwrap();
-        let d = model
-            .forward_with(&rows, &x, &t, None, Ops::Differentiable)
-            .unwrap();
-        let f: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
-        let d: Vec<f32> = d.flatten_all().unwrap().to_vec1().unwrap();
-        let diff = max_abs_diff(&f, &d);
-        assert!(diff < 1e-4, "fused vs differentiable differ by {diff}");
-    }
+    assert_fused_matches_differentiable(&small_config());
 }
 
 #[test]
@@ -312,6 +301,15 @@ fn every_variable_gets_a_gradient_with_the_rigid_motion_head() {
     every_variable_gets_a_gradient_with(cfg, None);
 }
 
+#[test]
+fn every_variable_gets_a_gradient_with_distance_classes() {
+    let cfg = DenoiserConfig {
+        spatial_buckets: 4,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
 /// The loss goes through [`Denoiser::forward_train`]: with `dropout`, with masks of that
 /// rate; with a self-conditioning config, with a random previous estimate.
 fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {
@@ -358,6 +356,24 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>
     }
     missing.sort();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
+    // The distance classes share their layer's relation tensors with the topological ones,
+    // so check their own rows: random rigs in a unit box have pairs in the first and the
+    // last bucket at least.
+    let topo = RelationKinds::topological(cfg.max_hops, cfg.root_links).count();
+    for name in (0..cfg.layers).flat_map(|l| ["rel_q", "rel_k"].map(|s| format!("layers.{l}.{s}")))
+    {
+        if cfg.spatial_buckets == 0 {
+            break;
+        }
+        let g = grads.get(data[&name].as_tensor()).expect("a gradient");
+        let rows = g.narrow(0, topo, cfg.spatial_buckets).unwrap();
+        let per_class: Vec<f32> = rows.abs().unwrap().sum(1).unwrap().to_vec1().unwrap();
+        let reached = per_class.iter().filter(|&&v| v > 0.0).count();
+        assert!(
+            reached >= 2,
+            "{name}: distance classes with a gradient {per_class:?}"
+        );
+    }
 }
 
 #[test]

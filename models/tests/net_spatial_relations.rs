@@ -7,7 +7,9 @@ use candle_core::{Device, IndexOp};
 use models::net::{
     DenoiserConfig, ModelMeta, Ops, RelationKinds, RigCondition, RootLinks, spatial_bucket, weights,
 };
-use net_common::{max_abs_diff, noisy_batch, random_model, random_rig, small_config};
+use net_common::{
+    assert_fused_matches_differentiable, noisy_batch, random_model, random_rig, small_config,
+};
 
 fn spatial_config() -> DenoiserConfig {
     DenoiserConfig {
@@ -84,53 +86,7 @@ fn every_pair_gets_its_distance_class_in_the_tables() {
 
 #[test]
 fn fused_and_differentiable_ops_agree_with_distance_classes() {
-    let cfg = spatial_config();
-    let (model, _vm) = random_model(&cfg, 7);
-    let a = model.prepare(&random_rig(6, cfg.feature_dim, 8)).unwrap();
-    let b = model.prepare(&random_rig(11, cfg.feature_dim, 9)).unwrap();
-    for rows in [vec![&a, &a], vec![&a, &b, &b]] {
-        let (x, t) = noisy_batch(&rows, 11, 10);
-        let f = model.forward_with(&rows, &x, &t, None, Ops::Fused).unwrap();
-        let d = model
-            .forward_with(&rows, &x, &t, None, Ops::Differentiable)
-            .unwrap();
-        let f: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
-        let d: Vec<f32> = d.flatten_all().unwrap().to_vec1().unwrap();
-        let diff = max_abs_diff(&f, &d);
-        assert!(diff < 1e-4, "fused vs differentiable differ by {diff}");
-    }
-}
-
-#[test]
-fn training_reaches_the_distance_embeddings_of_every_layer() {
-    let cfg = spatial_config();
-    let (model, varmap) = random_model(&cfg, 21);
-    let a = model.prepare(&random_rig(6, cfg.feature_dim, 22)).unwrap();
-    let b = model.prepare(&random_rig(10, cfg.feature_dim, 23)).unwrap();
-    let rows = [&a, &b];
-    let (x, t) = noisy_batch(&rows, 10, 24);
-    let (target, _) = noisy_batch(&rows, 10, 25);
-    let y = model.forward_train(&rows, &x, &t, None, None).unwrap();
-    let loss = (y - target).unwrap().sqr().unwrap().mean_all().unwrap();
-    let grads = loss.backward().unwrap();
-    let data = varmap.data().lock().unwrap();
-    let topo = RelationKinds::topological(cfg.max_hops, cfg.root_links).count();
-    for layer in 0..cfg.layers {
-        for side in ["rel_q", "rel_k"] {
-            let name = format!("layers.{layer}.{side}");
-            let var = data.get(&name).unwrap_or_else(|| panic!("{name} exists"));
-            assert_eq!(var.dims(), &[cfg.relation_classes(), cfg.d_model]);
-            let g = grads.get(var.as_tensor()).expect("a gradient");
-            let rows = g.narrow(0, topo, cfg.spatial_buckets).unwrap();
-            let per_class: Vec<f32> = rows.abs().unwrap().sum(1).unwrap().to_vec1().unwrap();
-            // Random rigs in a unit box have pairs in the first and the last bucket at least.
-            let reached = per_class.iter().filter(|&&v| v > 0.0).count();
-            assert!(
-                reached >= 2,
-                "{name}: distance classes with a gradient {per_class:?}"
-            );
-        }
-    }
+    assert_fused_matches_differentiable(&spatial_config());
 }
 
 #[test]

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use models::net::{Denoiser, DenoiserConfig, PreparedRig, RigCondition};
+use models::net::{Denoiser, DenoiserConfig, Ops, PreparedRig, RigCondition};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -107,4 +107,23 @@ pub fn noisy_batch(rows: &[&PreparedRig], jmax: usize, seed: u64) -> (Tensor, Te
         .map(|i| ((i * 37 + 11) % 100) as f32)
         .collect();
     (x, Tensor::from_vec(t, rows.len(), &dev).unwrap())
+}
+
+/// Checks that a random-weight model of `cfg` gives the same x̂0 through the fused kernels
+/// and through the differentiable ops, on a one-rig batch and on a padded two-rig batch.
+pub fn assert_fused_matches_differentiable(cfg: &DenoiserConfig) {
+    let (model, _vm) = random_model(cfg, 7);
+    let a = model.prepare(&random_rig(6, cfg.feature_dim, 8)).unwrap();
+    let b = model.prepare(&random_rig(11, cfg.feature_dim, 9)).unwrap();
+    for rows in [vec![&a, &a], vec![&a, &b, &b]] {
+        let (x, t) = noisy_batch(&rows, 11, 10);
+        let f = model.forward_with(&rows, &x, &t, None, Ops::Fused).unwrap();
+        let d = model
+            .forward_with(&rows, &x, &t, None, Ops::Differentiable)
+            .unwrap();
+        let f: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
+        let d: Vec<f32> = d.flatten_all().unwrap().to_vec1().unwrap();
+        let diff = max_abs_diff(&f, &d);
+        assert!(diff < 1e-4, "fused vs differentiable differ by {diff}");
+    }
 }
