@@ -3,8 +3,9 @@
 
 use glam::{DQuat, DVec3};
 use models::eval::{
-    Baseline, EvalError, MAX_SCORE_SAMPLES, baseline_samples, bone_length_error, edit_error,
-    edit_targets, fabrik, score, score_baselines, subsample,
+    Baseline, EvalError, MAX_SCORE_SAMPLES, SAME_REST_TOLERANCE, baseline_samples,
+    bone_length_error, edit_error, edit_targets, fabrik, same_rest, score, score_baselines,
+    subsample,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -406,4 +407,23 @@ fn score_baselines_scores_all_four_in_order() {
         all[3].1,
         score(&generated, &reference, &rest, &parents, 3).unwrap()
     );
+}
+
+#[test]
+fn same_rest_refuses_other_node_counts_shifted_frames_and_nan() {
+    let (rest, _) = humanoid();
+    assert_eq!(same_rest(&rest, &rest), Ok(()));
+    let mut near = rest.clone();
+    near[4][1] += SAME_REST_TOLERANCE * 0.5;
+    assert_eq!(same_rest(&near, &rest), Ok(()), "float noise is one frame");
+    let e = same_rest(&rest[..11], &rest).unwrap_err().to_string();
+    assert!(e.contains("11 nodes") && e.contains("12"), "{e}");
+    // A rescaled frame (another bounding box) is refused at its first moved node.
+    let scaled: Vec<[f32; 3]> = rest.iter().map(|p| p.map(|v| v * 0.9)).collect();
+    let e = same_rest(&scaled, &rest).unwrap_err().to_string();
+    assert!(e.contains("model_rest") && e.contains("node 0"), "{e}");
+    let mut nan = rest.clone();
+    nan[7][2] = f32::NAN;
+    let e = same_rest(&nan, &rest).unwrap_err().to_string();
+    assert!(e.contains("node 7"), "{e}");
 }

@@ -257,3 +257,53 @@ fn the_vertex_limit_holds_for_draco() {
         Err(ImportError::TooManyVertices { max: 10, .. })
     ));
 }
+
+/// Normalised rest positions of a file imported with `o`, as the dataset builder records them.
+fn normalised_rest(glb: &[u8], o: &ImportOptions) -> Vec<[f32; 3]> {
+    let rig = import_rig(glb, "draco", o).expect("import");
+    models::data::builder::NormalisedRig::new(&rig)
+        .rest
+        .iter()
+        .map(|p| p.to_array())
+        .collect()
+}
+
+#[test]
+fn the_dataset_import_options_keep_a_draco_file_in_one_frame() {
+    use models::data::BuildOptions;
+    use models::eval::same_rest;
+    let glb = dracoify(&made(Creature::Quadruped), None);
+    let skeleton_only = BuildOptions::default();
+    let with_mesh = BuildOptions {
+        draco_meshes: true,
+        ..BuildOptions::default()
+    };
+    assert!(!skeleton_only.import_options().decode_draco);
+    assert!(with_mesh.import_options().decode_draco);
+    for b in [&skeleton_only, &with_mesh] {
+        let a = normalised_rest(&glb, &b.import_options());
+        let again = normalised_rest(&glb, &b.import_options());
+        assert_eq!(same_rest(&a, &again), Ok(()));
+    }
+    // Skeleton-only, every joint is a node; with the mesh only the weighted ones are, and the
+    // mesh's box sets floor and scale. A model fed one import cannot be scored against ground
+    // truth from the other.
+    let off = normalised_rest(&glb, &skeleton_only.import_options());
+    let on = normalised_rest(&glb, &with_mesh.import_options());
+    let e = same_rest(&on, &off).unwrap_err().to_string();
+    assert!(
+        e.contains("model_rest") && e.contains("imported differently"),
+        "{e}"
+    );
+    let scale = |b: &BuildOptions| {
+        let rig = import_rig(&glb, "draco", &b.import_options()).expect("import");
+        models::data::builder::NormalisedRig::new(&rig)
+            .normalizer
+            .scale
+    };
+    let (s_off, s_on) = (scale(&skeleton_only), scale(&with_mesh));
+    assert!(
+        (s_off - s_on).abs() > 1e-3 * s_on.abs(),
+        "the frames differ in scale too: {s_off} vs {s_on}"
+    );
+}

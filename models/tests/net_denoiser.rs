@@ -4,8 +4,8 @@ mod net_common;
 
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
-    BranchDropout, Denoiser, DenoiserConfig, EdgeType, ModelMeta, NetError, Ops, PreparedRig,
-    RelationKinds, RigCondition, RootLinks, weights,
+    BranchDropout, Denoiser, DenoiserConfig, EdgeType, HEIGHT_CLASSES, ModelMeta, NetError, Ops,
+    PreparedRig, RelationKinds, RigCondition, RootLinks, weights,
 };
 use net_common::{
     assert_fused_matches_differentiable, max_abs_diff, noisy_batch as batch, random_model,
@@ -310,6 +310,16 @@ fn every_variable_gets_a_gradient_with_distance_classes() {
     every_variable_gets_a_gradient_with(cfg, None);
 }
 
+#[test]
+fn every_variable_gets_a_gradient_with_distance_and_height_classes() {
+    let cfg = DenoiserConfig {
+        spatial_buckets: 4,
+        height_relations: true,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
 /// The loss goes through [`Denoiser::forward_train`]: with `dropout`, with masks of that
 /// rate; with a self-conditioning config, with a random previous estimate.
 fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {
@@ -356,23 +366,31 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>
     }
     missing.sort();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
-    // The distance classes share their layer's relation tensors with the topological ones,
-    // so check their own rows: random rigs in a unit box have pairs in the first and the
-    // last bucket at least.
+    // The distance and height classes share their layer's relation tensors with the
+    // topological ones, so check their own rows: random rigs in a unit box have pairs in the
+    // first and the last distance bucket, and far above and far below, at least.
+    let kinds = cfg.relation_kinds();
     let topo = RelationKinds::topological(cfg.max_hops, cfg.root_links).count();
+    let extra = [
+        ("distance", topo, cfg.spatial_buckets),
+        (
+            "height",
+            kinds.height_offset(),
+            if kinds.height { HEIGHT_CLASSES } else { 0 },
+        ),
+    ];
     for name in (0..cfg.layers).flat_map(|l| ["rel_q", "rel_k"].map(|s| format!("layers.{l}.{s}")))
     {
-        if cfg.spatial_buckets == 0 {
-            break;
-        }
         let g = grads.get(data[&name].as_tensor()).expect("a gradient");
-        let rows = g.narrow(0, topo, cfg.spatial_buckets).unwrap();
-        let per_class: Vec<f32> = rows.abs().unwrap().sum(1).unwrap().to_vec1().unwrap();
-        let reached = per_class.iter().filter(|&&v| v > 0.0).count();
-        assert!(
-            reached >= 2,
-            "{name}: distance classes with a gradient {per_class:?}"
-        );
+        for &(what, start, len) in extra.iter().filter(|e| e.2 > 0) {
+            let rows = g.narrow(0, start, len).unwrap();
+            let per_class: Vec<f32> = rows.abs().unwrap().sum(1).unwrap().to_vec1().unwrap();
+            let reached = per_class.iter().filter(|&&v| v > 0.0).count();
+            assert!(
+                reached >= 2,
+                "{name}: {what} classes with a gradient {per_class:?}"
+            );
+        }
     }
 }
 

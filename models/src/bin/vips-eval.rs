@@ -22,7 +22,7 @@ use models::data::split::Split;
 use models::data::{BuildOptions, load_or_build};
 use models::eval::{self, EvalRow};
 use models::pose_space::{Handle, JobOutput, JobRequest, PoseSpace, SamplerSpec};
-use models::rig::import::{ImportOptions, import_rig};
+use models::rig::import::import_rig;
 
 /// Command-line options.
 #[derive(Parser, Debug)]
@@ -84,6 +84,12 @@ struct Args {
     /// Score at most this many rigs of the split (every `n/limit`-th, so families spread).
     #[arg(long)]
     limit: Option<usize>,
+    /// Decode the meshes of Draco-compressed files for the ground truth and the model alike,
+    /// as the service does (`vips-train --draco-meshes`). Off, those files are scored
+    /// skeleton-only, as the shipped weights were trained on them. No dev-split file is
+    /// Draco-compressed.
+    #[arg(long)]
+    draco_meshes: bool,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -95,7 +101,13 @@ fn main() -> anyhow::Result<()> {
         None => PoseSpace::load_default()?,
     };
     let sigma = space.meta().sigma_p;
-    let ds = load_or_build(&args.rigs, &args.cache, &BuildOptions::default(), false)?;
+    let build = BuildOptions {
+        draco_meshes: args.draco_meshes,
+        ..BuildOptions::default()
+    };
+    let ds = load_or_build(&args.rigs, &args.cache, &build, false)?;
+    // The model's input must come from the import the ground truth came from.
+    let import_opts = build.import_options();
     let sampler = match args.sampler.as_str() {
         "ddpm" => SamplerSpec::Ddpm,
         "ddim" => SamplerSpec::ddim_or_card(args.steps, args.eta, args.plan_shift, space.meta()),
@@ -115,11 +127,7 @@ fn main() -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     for (ri, rec) in pool.into_iter().step_by(stride).enumerate() {
         let bytes = std::fs::read(args.rigs.join(&rec.path))?;
-        let opts = ImportOptions {
-            skeleton_only_if_mesh_undecodable: true,
-            ..ImportOptions::default()
-        };
-        let mut rig = import_rig(&bytes, &rec.path, &opts).context(rec.path.clone())?;
+        let mut rig = import_rig(&bytes, &rec.path, &import_opts).context(rec.path.clone())?;
         if args.strip_names {
             for (k, j) in rig.joints.iter_mut().enumerate() {
                 j.name = format!("Bone.{k:03}");
@@ -127,6 +135,12 @@ fn main() -> anyhow::Result<()> {
         }
         let rig = Arc::new(rig);
         let prepared = space.prepare(rig.clone())?;
+        let model_rest: Vec<[f32; 3]> = prepared
+            .rest_normalised()
+            .iter()
+            .map(|p| p.to_array())
+            .collect();
+        eval::same_rest(&model_rest, &rec.rest).context(rec.path.clone())?;
         let rest: Vec<[f32; 3]> = rec.rest.clone();
         let parents = rec.parents.clone();
         let gt: Vec<Vec<[f32; 3]>> = rec

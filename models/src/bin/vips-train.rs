@@ -134,6 +134,10 @@ struct Args {
     /// also gets a class for how far apart its two rest positions are.
     #[arg(long, default_value_t = 0)]
     spatial_buckets: usize,
+    /// Signed rest-height relation classes in the attention: every node pair also gets a
+    /// class for how far its second node sits above or below its first.
+    #[arg(long)]
+    height_relations: bool,
     /// Share of rows trained at the lowest noise levels (`--low-t-levels` of them) rather
     /// than at a uniform level.
     #[arg(long, default_value_t = 0.0)]
@@ -327,6 +331,7 @@ fn main() -> anyhow::Result<()> {
         cfg.model.rigid_motion_scale = ds.sigma_p;
     }
     cfg.model.spatial_buckets = args.spatial_buckets;
+    cfg.model.height_relations = args.height_relations;
     cfg.model.root_links = if args.root_links == "siblings" {
         RootLinks::Siblings
     } else {

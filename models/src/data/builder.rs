@@ -52,6 +52,25 @@ impl Default for BuildOptions {
     }
 }
 
+impl BuildOptions {
+    /// The import options the builder reads every file with.
+    ///
+    /// Whatever scores a model against this dataset's ground truth must import the rigs with
+    /// these too: a Draco file imported skeleton-only and the same file with its mesh decoded
+    /// have different node sets and normalised frames (floor and scale come from the mesh's
+    /// box when there is one), so their poses cannot be compared.
+    pub fn import_options(&self) -> ImportOptions {
+        ImportOptions {
+            fps: self.fps,
+            // A Draco stream that is off (the default) or does not decode still leaves good
+            // training data: the skeleton and clips are never compressed.
+            decode_draco: self.draco_meshes,
+            skeleton_only_if_mesh_undecodable: true,
+            ..ImportOptions::default()
+        }
+    }
+}
+
 /// One clip's frames inside [`RigRecord::offsets`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ClipSpan {
@@ -262,14 +281,7 @@ pub fn build_dataset(
         files: entries.len(),
         ..Default::default()
     };
-    let import_opts = ImportOptions {
-        fps: opts.fps,
-        // A Draco stream that is off (the default) or does not decode still leaves good
-        // training data: the skeleton and clips are never compressed.
-        decode_draco: opts.draco_meshes,
-        skeleton_only_if_mesh_undecodable: true,
-        ..ImportOptions::default()
-    };
+    let import_opts = opts.import_options();
     let mut rigs = Vec::new();
     for entry in entries {
         let path = rigs_dir.join(&entry.path);

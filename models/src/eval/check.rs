@@ -33,6 +33,44 @@ pub(crate) fn vectors(
     Ok(dim)
 }
 
+/// Largest coordinate difference at which two normalised rest poses count as one frame in
+/// [`same_rest`]: far below any bone, far above float noise.
+pub const SAME_REST_TOLERANCE: f32 = 1e-4;
+
+/// Checks that the rest pose a model was conditioned on (`model_rest`) is the ground truth's
+/// (`gt_rest`): the same node count and every coordinate within [`SAME_REST_TOLERANCE`].
+/// Generated and ground-truth poses are only comparable in one normalised frame; a rig that
+/// was imported differently for the two (a Draco file skeleton-only for one and with its
+/// mesh for the other) fails here instead of scoring as a broken model.
+pub fn same_rest(model_rest: &[[f32; 3]], gt_rest: &[[f32; 3]]) -> Result<(), EvalError> {
+    if model_rest.len() != gt_rest.len() {
+        return Err(EvalError::BadParameter {
+            what: "model_rest",
+            problem: format!(
+                "{} nodes where the ground truth has {}: the rig was imported differently",
+                model_rest.len(),
+                gt_rest.len()
+            ),
+        });
+    }
+    for (index, (a, b)) in model_rest.iter().zip(gt_rest).enumerate() {
+        // Not `f32::max`, which would drop a NaN: a non-finite node is refused too.
+        let d = (0..3)
+            .map(|k| (a[k] - b[k]).abs())
+            .fold(0.0, |m: f32, v| if v.is_nan() || v > m { v } else { m });
+        if !(d <= SAME_REST_TOLERANCE) {
+            return Err(EvalError::BadParameter {
+                what: "model_rest",
+                problem: format!(
+                    "node {index} rests {d:.3e} from the ground truth's rest (tolerance \
+                     {SAME_REST_TOLERANCE:e}): the two are in different normalised frames"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Checks that two vector sets share one dimension. Returns it.
 pub(crate) fn vector_pair(
     a_what: &'static str,

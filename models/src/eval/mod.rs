@@ -32,7 +32,7 @@ pub mod score;
 pub mod table;
 
 pub use baselines::{Baseline, SamplesAndReference, baseline_samples};
-pub use check::flatten_offsets;
+pub use check::{SAME_REST_TOLERANCE, flatten_offsets, same_rest};
 pub use fsd::{FsdParts, fsd, fsd_parts};
 pub use ik::{edit_targets, fabrik};
 pub use manifold::precision_recall;

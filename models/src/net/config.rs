@@ -75,6 +75,11 @@ pub struct DenoiserConfig {
     /// 0 (weights saved before the option existed) keeps the topological relations only.
     #[serde(default)]
     pub spatial_buckets: usize,
+    /// Every node pair also gets a relation class for the signed height of the second node's
+    /// rest position above the first's ([`super::relations::height_class`]). Off in weights
+    /// saved before the option existed.
+    #[serde(default)]
+    pub height_relations: bool,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -127,6 +132,7 @@ impl Default for DenoiserConfig {
             self_condition: false,
             rigid_motion_scale: 0.0,
             spatial_buckets: 0,
+            height_relations: false,
         }
     }
 }
@@ -211,11 +217,12 @@ impl DenoiserConfig {
             max_hops: self.max_hops,
             links: self.root_links,
             spatial_buckets: self.spatial_buckets,
+            height: self.height_relations,
         }
     }
 
     /// Number of relation classes per node pair: hop distances `0..=max_hops`, the six edge
-    /// types, then the rest-distance buckets.
+    /// types, then the rest-distance buckets and the height classes.
     pub fn relation_classes(&self) -> usize {
         self.relation_kinds().count()
     }

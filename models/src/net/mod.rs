@@ -28,7 +28,10 @@ pub use config::{DenoiserConfig, MAX_NODES, ModelMeta, RootLinks};
 pub use denoiser::{Denoiser, PreparedRig};
 pub use dropout::BranchDropout;
 pub use layers::Ops;
-pub use relations::{EdgeType, RelationKinds, RigCondition, spatial_bucket};
+pub use relations::{
+    EdgeType, HEIGHT_CLASSES, HEIGHT_EDGES, RelationKinds, RigCondition, height_class,
+    spatial_bucket,
+};
 pub use weights::{LoadedModel, ModelCard};
 
 /// The compute threads the kernels use: `RAYON_NUM_THREADS`, else the physical cores, as read

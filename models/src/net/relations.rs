@@ -1,6 +1,7 @@
 //! Rig conditioning: rest positions, node features and the pairwise relations that the graph
 //! attention consumes (AnyTop / GRPE: hop distance and edge type; optionally a bucket of the
-//! pair's rest-pose distance, [`RelationKinds::spatial_buckets`]).
+//! pair's rest-pose distance, [`RelationKinds::spatial_buckets`], and of its signed height
+//! difference, [`RelationKinds::height`]).
 
 use candle_core::{Device, Tensor};
 
@@ -60,15 +61,43 @@ pub fn spatial_bucket(distance: f32, buckets: usize) -> usize {
     bucket
 }
 
+/// Number of signed rest-height classes ([`height_class`]).
+pub const HEIGHT_CLASSES: usize = 5;
+
+/// Edges of the signed rest-height classes, in normalised units (bbox diagonal 1): within
+/// ±0.03 is level, up to ±0.15 is a little above or below, beyond that far above or below.
+pub const HEIGHT_EDGES: [f32; 2] = [0.03, 0.15];
+
+/// The signed rest-height class of a pair whose second node sits `dy` above the first (up is
+/// +Y in the normalised frame): 0 far below, 1 below, 2 level, 3 above, 4 far above. NaN
+/// counts as level.
+pub fn height_class(dy: f32) -> usize {
+    let [near, far] = HEIGHT_EDGES;
+    if dy > far {
+        4
+    } else if dy > near {
+        3
+    } else if dy < -far {
+        0
+    } else if dy < -near {
+        1
+    } else {
+        2
+    }
+}
+
 /// Which relation classes the attention reads for every ordered node pair (i, j): its hop
 /// distance clipped at `max_hops` (classes `0..=max_hops`), its edge type (the next
 /// [`EdgeType::COUNT`]) and, when `spatial_buckets > 0`, the bucket of the distance between
-/// the two rest positions ([`spatial_bucket`], the last `spatial_buckets` classes).
+/// the two rest positions ([`spatial_bucket`], the next `spatial_buckets` classes) and, when
+/// `height` is set, the signed height of j's rest position above i's ([`height_class`], the
+/// last [`HEIGHT_CLASSES`]).
 ///
 /// Why the distance: hops see only the hierarchy, and some rigs hang bones that move
 /// together far apart in it (IK foot bones under the root sit on the leg's end, 1 hop from the
 /// root and many from the leg). Nearness in the rest pose is the same kind of fact on every
-/// skeleton.
+/// skeleton. Why the height: the distance is symmetric, so it cannot say which of two near
+/// bones is the foot on the ground; up is the one direction every normalised rig shares.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RelationKinds {
     /// Hop distances are clipped here.
@@ -77,6 +106,8 @@ pub struct RelationKinds {
     pub links: RootLinks,
     /// Number of rest-distance buckets; 0 leaves the distance out.
     pub spatial_buckets: usize,
+    /// Adds the signed rest-height classes.
+    pub height: bool,
 }
 
 impl RelationKinds {
@@ -86,17 +117,27 @@ impl RelationKinds {
             max_hops,
             links,
             spatial_buckets: 0,
+            height: false,
         }
     }
 
     /// Number of relation classes R.
     pub fn count(&self) -> usize {
+        self.max_hops + 1 + EdgeType::COUNT + self.spatial_buckets + self.height_count()
+    }
+
+    /// Classes per pair: 2, plus one each for the distance and the height.
+    pub fn per_pair(&self) -> usize {
+        2 + usize::from(self.spatial_buckets > 0) + usize::from(self.height)
+    }
+
+    /// Index of the first height class.
+    pub fn height_offset(&self) -> usize {
         self.max_hops + 1 + EdgeType::COUNT + self.spatial_buckets
     }
 
-    /// Classes per pair: 2, or 3 with the distance.
-    pub fn per_pair(&self) -> usize {
-        if self.spatial_buckets > 0 { 3 } else { 2 }
+    fn height_count(&self) -> usize {
+        if self.height { HEIGHT_CLASSES } else { 0 }
     }
 }
 
@@ -294,20 +335,24 @@ impl RigCondition {
         (hop.min(max_hops), edge)
     }
 
-    /// The relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type, distance
-    /// class]`; only the first [`RelationKinds::per_pair`] are meaningful (the third is 0
-    /// without the distance).
-    fn classes(&self, i: usize, j: usize, kinds: RelationKinds) -> [usize; 3] {
+    /// The relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type, then the
+    /// distance class and the height class when present]`; only the first
+    /// [`RelationKinds::per_pair`] are meaningful (the rest are 0).
+    fn classes(&self, i: usize, j: usize, kinds: RelationKinds) -> [usize; 4] {
         let (hop, edge) = self.pair(i, j, kinds.max_hops, kinds.links);
         let topo = kinds.max_hops + 1 + EdgeType::COUNT;
-        let spatial = if kinds.spatial_buckets > 0 {
-            let (a, b) = (self.rest[i], self.rest[j]);
+        let (a, b) = (self.rest[i], self.rest[j]);
+        let mut out = [hop, kinds.max_hops + 1 + edge as usize, 0, 0];
+        let mut next = 2;
+        if kinds.spatial_buckets > 0 {
             let d2: f32 = (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum();
-            topo + spatial_bucket(d2.sqrt(), kinds.spatial_buckets)
-        } else {
-            0
-        };
-        [hop, kinds.max_hops + 1 + edge as usize, spatial]
+            out[next] = topo + spatial_bucket(d2.sqrt(), kinds.spatial_buckets);
+            next += 1;
+        }
+        if kinds.height {
+            out[next] = kinds.height_offset() + height_class(b[1] - a[1]);
+        }
+        out
     }
 
     /// Hop distance and edge type of (i, j) under `links`, the hop clipped at `max_hops`.
@@ -325,7 +370,7 @@ impl RigCondition {
 
     /// The relation multi-hot tables for the attention, each `[n, R, n]` with
     /// R = [`RelationKinds::count`] classes (hop one-hot, edge-type one-hot, then the
-    /// distance one-hot when present; every pair has exactly [`RelationKinds::per_pair`]
+    /// distance and height one-hots when present; every pair has exactly [`RelationKinds::per_pair`]
     /// ones):
     /// - `query[i, r, j]` = 1 when pair (i, j) has class r (used as a batch over i);
     /// - `key[j, r, i]`   = 1 when pair (i, j) has class r (used as a batch over j).
