@@ -58,7 +58,7 @@ pub fn same_rest(model_rest: &[[f32; 3]], gt_rest: &[[f32; 3]]) -> Result<(), Ev
         let d = (0..3)
             .map(|k| (a[k] - b[k]).abs())
             .fold(0.0, |m: f32, v| if v.is_nan() || v > m { v } else { m });
-        if !(d <= SAME_REST_TOLERANCE) {
+        if d.is_nan() || d > SAME_REST_TOLERANCE {
             return Err(EvalError::BadParameter {
                 what: "model_rest",
                 problem: format!(
