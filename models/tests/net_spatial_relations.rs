@@ -20,6 +20,11 @@ fn spatial_config() -> DenoiserConfig {
     }
 }
 
+/// A condition without node features, for the relation-table tests.
+fn featureless(rest: &[[f32; 3]], parents: &[Option<usize>]) -> RigCondition {
+    RigCondition::new(rest, &vec![vec![]; rest.len()], parents, &Device::Cpu).unwrap()
+}
+
 #[test]
 fn buckets_double_from_the_first_edge_and_saturate() {
     // Edges of 4 buckets: 0.02, 0.04, 0.08.
@@ -49,7 +54,7 @@ fn every_pair_gets_its_distance_class_in_the_tables() {
         [0.0, 0.01, 0.0],
     ];
     let parents = [None, Some(0), Some(1), Some(0)];
-    let c = RigCondition::new(&rest, &vec![vec![]; 4], &parents, &Device::Cpu).unwrap();
+    let c = featureless(&rest, &parents);
     let kinds = RelationKinds {
         max_hops: 5,
         links: RootLinks::Separate,
@@ -170,7 +175,7 @@ fn every_pair_gets_its_height_class_after_its_distance_class() {
         [0.1, 0.01, 0.0],
     ];
     let parents = [None, Some(0), Some(1), Some(2)];
-    let c = RigCondition::new(&rest, &vec![vec![]; 4], &parents, &Device::Cpu).unwrap();
+    let c = featureless(&rest, &parents);
     let kinds = DenoiserConfig {
         spatial_buckets: 4,
         height_relations: true,

@@ -123,7 +123,7 @@ impl RelationKinds {
 
     /// Number of relation classes R.
     pub fn count(&self) -> usize {
-        self.max_hops + 1 + EdgeType::COUNT + self.spatial_buckets + self.height_count()
+        self.height_offset() + self.height_count()
     }
 
     /// Classes per pair: 2, plus one each for the distance and the height.
@@ -131,9 +131,14 @@ impl RelationKinds {
         2 + usize::from(self.spatial_buckets > 0) + usize::from(self.height)
     }
 
-    /// Index of the first height class.
+    /// Index of the first distance class: after the hop and edge-type classes.
+    pub fn spatial_offset(&self) -> usize {
+        self.max_hops + 1 + EdgeType::COUNT
+    }
+
+    /// Index of the first height class: after the distance classes.
     pub fn height_offset(&self) -> usize {
-        self.max_hops + 1 + EdgeType::COUNT + self.spatial_buckets
+        self.spatial_offset() + self.spatial_buckets
     }
 
     fn height_count(&self) -> usize {
@@ -340,13 +345,12 @@ impl RigCondition {
     /// [`RelationKinds::per_pair`] are meaningful (the rest are 0).
     fn classes(&self, i: usize, j: usize, kinds: RelationKinds) -> [usize; 4] {
         let (hop, edge) = self.pair(i, j, kinds.max_hops, kinds.links);
-        let topo = kinds.max_hops + 1 + EdgeType::COUNT;
         let (a, b) = (self.rest[i], self.rest[j]);
         let mut out = [hop, kinds.max_hops + 1 + edge as usize, 0, 0];
         let mut next = 2;
         if kinds.spatial_buckets > 0 {
             let d2: f32 = (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum();
-            out[next] = topo + spatial_bucket(d2.sqrt(), kinds.spatial_buckets);
+            out[next] = kinds.spatial_offset() + spatial_bucket(d2.sqrt(), kinds.spatial_buckets);
             next += 1;
         }
         if kinds.height {
