@@ -341,8 +341,15 @@ pub struct Trainer {
 
 impl Trainer {
     /// A trainer over `ds` writing to `dir`; resumes from `dir/checkpoint` when it exists.
-    pub fn new(ds: &Dataset, cfg: TrainConfig, dir: &Path) -> Result<Trainer, TrainError> {
+    ///
+    /// A fine-tune on other data (a different σ_P: more rigs, Draco meshes decoded) resumes
+    /// at the σ_P its weights were trained at: see [`keep_trained_scale`].
+    pub fn new(ds: &Dataset, mut cfg: TrainConfig, dir: &Path) -> Result<Trainer, TrainError> {
         let device = Device::Cpu;
+        let saved = read_checkpoint_state(&dir.join("checkpoint"))?;
+        if let Some(state) = &saved {
+            keep_trained_scale(&mut cfg.model, &state.config.model);
+        }
         let rigs: Vec<RigRecord> = ds
             .rigs
             .iter()
@@ -398,7 +405,9 @@ impl Trainer {
             dir: dir.to_path_buf(),
             wall_s: 0.0,
         };
-        t.resume()?;
+        if let Some(state) = saved {
+            t.resume(state)?;
+        }
         Ok(t)
     }
 
@@ -727,17 +736,14 @@ impl Trainer {
         Ok(())
     }
 
-    /// Loads `dir/checkpoint` if present.
-    fn resume(&mut self) -> Result<(), TrainError> {
+    /// Loads the weights, EMA and optimiser state of `dir/checkpoint`, whose `state` was read
+    /// before the model was built.
+    fn resume(&mut self, state: CheckpointState) -> Result<(), TrainError> {
         let dir = self.ckpt_dir();
-        let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else {
-            return Ok(());
-        };
         let err = |e: &dyn std::fmt::Display| TrainError::Checkpoint {
             path: dir.display().to_string(),
             reason: e.to_string(),
         };
-        let state: CheckpointState = serde_json::from_str(&text).map_err(|e| err(&e))?;
         if state.config.model != self.cfg.model {
             return Err(err(
                 &"checkpoint architecture differs from the requested one",
@@ -752,6 +758,12 @@ impl Trainer {
         let opt: HashMap<String, Tensor> =
             candle_core::safetensors::load(dir.join("optim.safetensors"), &self.device)?;
         self.opt.restore(&opt, state.step)?;
+        if state.meta.sigma_p != self.meta.sigma_p {
+            eprintln!(
+                "this data's sigma_p is {}; the run keeps the checkpoint's {}",
+                self.meta.sigma_p, state.meta.sigma_p
+            );
+        }
         self.meta = state.meta;
         self.wall_s = state.wall_s;
         eprintln!("resumed from {} at step {}", dir.display(), state.step);
@@ -780,6 +792,30 @@ impl Trainer {
     /// The variables that receive gradients, by name (for tests).
     pub fn vars(&self) -> Vec<(String, Var)> {
         named_vars(&self.varmap)
+    }
+}
+
+/// The state of the checkpoint in `dir`, or `None` when there is none.
+fn read_checkpoint_state(dir: &Path) -> Result<Option<CheckpointState>, TrainError> {
+    let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else {
+        return Ok(None);
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| TrainError::Checkpoint {
+            path: dir.display().to_string(),
+            reason: e.to_string(),
+        })
+}
+
+/// Gives `requested` the bone-input scale of the checkpoint's `saved` config when both have
+/// the bone input on. The scale is the training data's σ_P, a constant of the data rather
+/// than of the architecture; the weights learnt it, and resuming keeps the checkpoint's card
+/// (σ_P and feature statistics) too. Bone input on against off stays an architecture change,
+/// which resuming refuses.
+fn keep_trained_scale(requested: &mut DenoiserConfig, saved: &DenoiserConfig) {
+    if requested.bone_input_scale > 0.0 && saved.bone_input_scale > 0.0 {
+        requested.bone_input_scale = saved.bone_input_scale;
     }
 }
 
