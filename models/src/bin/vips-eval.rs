@@ -85,9 +85,9 @@ struct Args {
     #[arg(long)]
     limit: Option<usize>,
     /// Decode the meshes of Draco-compressed files for the ground truth and the model alike,
-    /// as the service does (`vips-train --draco-meshes`). Off, those files are scored
-    /// skeleton-only, as the shipped weights were trained on them. No dev-split file is
-    /// Draco-compressed.
+    /// as the service does and as the shipped fine-tune trained on them (`vips-train
+    /// --draco-meshes`). Off, those files are scored skeleton-only, as the dev runs trained on
+    /// them. No dev-split file is Draco-compressed.
     #[arg(long)]
     draco_meshes: bool,
 }

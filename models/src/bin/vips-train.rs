@@ -118,8 +118,8 @@ struct Args {
     /// beside the cycle), so training sees whole-body moves on made topologies.
     #[arg(long)]
     repertoire: bool,
-    /// Decode the meshes of Draco-compressed files (off: they train skeleton-only, as every
-    /// shipped model so far did).
+    /// Decode the meshes of Draco-compressed files, as the service does (off: they train
+    /// skeleton-only, as every dev run and every shipped model before session 26 did).
     #[arg(long)]
     draco_meshes: bool,
     /// The procedural creature kinds `--procedural` makes, comma-separated (quadruped, biped,

@@ -34,8 +34,9 @@ pub struct BuildOptions {
     /// ([`Creature::CLASSIC`] by default).
     pub procedural_kinds: Vec<Creature>,
     /// Decode the meshes of Draco-compressed files (`KHR_draco_mesh_compression`). Off by
-    /// default: every shipped model so far was trained with those files skeleton-only (every
-    /// joint a node, no mesh features), and the default keeps their commands reproducible.
+    /// default: every dev run, and every shipped model before session 26, was trained with
+    /// those files skeleton-only (every joint a node, no mesh features), and the default keeps
+    /// their commands reproducible.
     pub draco_meshes: bool,
 }
 
