@@ -4,23 +4,7 @@
 mod train_common;
 use models::data::Dataset;
 use models::train::{TrainConfig, Trainer};
-use train_common::{procedural_dataset, tiny_config};
-
-/// Every trainable variable's values, by name.
-fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
-    t.vars()
-        .into_iter()
-        .map(|(name, v)| {
-            let values = v
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            (name, values)
-        })
-        .collect()
-}
+use train_common::{procedural_dataset, tiny_config, var_values};
 
 /// The tiny configuration with the bone input on at `ds`'s σ_P, as `vips-train --bone-input`
 /// sets it.
@@ -48,7 +32,7 @@ fn a_resumed_run_trains_the_same_weights_as_one_that_never_stopped() {
     for _ in 0..4 {
         t.train_step().unwrap();
     }
-    let want = weights(&t);
+    let want = var_values(&t);
 
     let stopped = tempfile::tempdir().unwrap();
     train_and_checkpoint(&ds, bone_input_config(&ds), stopped.path(), 2);
@@ -57,7 +41,7 @@ fn a_resumed_run_trains_the_same_weights_as_one_that_never_stopped() {
     for _ in 0..2 {
         t.train_step().unwrap();
     }
-    let got = weights(&t);
+    let got = var_values(&t);
     assert_eq!(got.len(), want.len());
     for ((name, a), (_, b)) in got.iter().zip(&want) {
         assert_eq!(a, b, "{name} differs after the resume");

@@ -3,7 +3,7 @@
 
 mod train_common;
 use models::train::Trainer;
-use train_common::{procedural_dataset, tiny_config};
+use train_common::{procedural_dataset, tiny_config, var_values};
 
 /// Every trainable variable's values, by name, after `steps` optimiser steps from `seed`.
 /// With `self_condition`, the model reads its previous estimate and half the steps train
@@ -22,18 +22,7 @@ fn weights_after(
     for _ in 0..steps {
         t.train_step().unwrap();
     }
-    t.vars()
-        .into_iter()
-        .map(|(name, v)| {
-            let values = v
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            (name, values)
-        })
-        .collect()
+    var_values(&t)
 }
 
 #[test]

@@ -3,7 +3,7 @@
 
 use models::data::{BuildOptions, Dataset, build_dataset};
 use models::features::model_feature_dim;
-use models::train::TrainConfig;
+use models::train::{TrainConfig, Trainer};
 
 /// Every procedural creature once, built through the dataset builder with no files.
 pub fn procedural_dataset(dir: &std::path::Path) -> Dataset {
@@ -37,4 +37,22 @@ pub fn tiny_config(names: bool) -> TrainConfig {
     cfg.optim.total = 4;
     cfg.optim.warmup = 1;
     cfg
+}
+
+/// Every trainable variable's values, by name.
+// Not every test binary that includes this module compares weights.
+#[allow(dead_code)]
+pub fn var_values(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    t.vars()
+        .into_iter()
+        .map(|(name, v)| {
+            let values = v
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            (name, values)
+        })
+        .collect()
 }
