@@ -27,44 +27,12 @@
 //! Reads `../shared/data/rigs` through the dataset cache in `cache/`; positions are in the
 //! normalised frame (bbox diagonal 1).
 mod common;
-use glam::{Mat3, Quat, Vec3};
+use glam::{Quat, Vec3};
 use models::data::RigRecord;
+use models::data::rigid::{TURN_THRESHOLD, centroid, fit_rigid, turn_angle};
 use models::data::split::Split;
 use models::eval::{Baseline, geometric_mean, score, score_baselines};
 use rand::{Rng, SeedableRng};
-
-/// The rotation nearest to `m` (its polar factor), by Newton's iteration; the identity when
-/// `m` is singular or a reflection.
-fn polar(m: Mat3) -> Mat3 {
-    let mut r = m;
-    for _ in 0..40 {
-        if r.determinant().abs() < 1e-12 {
-            return Mat3::IDENTITY;
-        }
-        r = (r + r.inverse().transpose()) * 0.5;
-    }
-    if r.determinant() < 0.0 {
-        Mat3::IDENTITY
-    } else {
-        r
-    }
-}
-
-fn centroid(p: &[Vec3]) -> Vec3 {
-    p.iter().copied().sum::<Vec3>() / p.len().max(1) as f32
-}
-
-/// The rigid motion that best maps `rest` onto `pose`: the rotation about the rest centroid,
-/// and the centroid's shift.
-fn fit_rigid(rest: &[Vec3], pose: &[Vec3]) -> (Mat3, Vec3) {
-    let (rc, pc) = (centroid(rest), centroid(pose));
-    let mut h = Mat3::ZERO;
-    for (a, b) in rest.iter().zip(pose) {
-        let (x, y) = (*a - rc, *b - pc);
-        h += Mat3::from_cols(y * x.x, y * x.y, y * x.z);
-    }
-    (polar(h), pc - rc)
-}
 
 /// Total variance of a set of per-node offset fields (the trace of their covariance).
 fn total_variance(sets: &[Vec<Vec3>]) -> f32 {
@@ -216,7 +184,7 @@ fn main() -> anyhow::Result<()> {
             let turned = |poses: &[Vec<Vec3>]| {
                 poses
                     .iter()
-                    .filter(|s| Quat::from_mat3(&fit_rigid(&rest, s).0).to_axis_angle().1 > 0.5)
+                    .filter(|s| turn_angle(&rest, s) > TURN_THRESHOLD)
                     .count()
             };
             println!(

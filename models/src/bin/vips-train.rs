@@ -97,6 +97,12 @@ struct Args {
     /// quadruped onto its left side, a biped backwards); unset: either way, even odds.
     #[arg(long)]
     fall_side: Option<f32>,
+    /// Give each rig as many falls as its own clips suggest: its fall probability is
+    /// `--fall` × (F + (1 − F) × its share of frames that turn the whole body by more than
+    /// 0.5 rad / the mean share), at most 0.5. F (in [0, 1]) is the floor every rig keeps;
+    /// unset: every rig falls with probability `--fall`.
+    #[arg(long, value_name = "F")]
+    fall_floor: Option<f32>,
     /// Probability per row of turning the whole pose about the vertical through its root
     /// (30°–120°, either way; the rest pose and features keep their facing).
     #[arg(long, default_value_t = 0.0)]
@@ -218,6 +224,7 @@ fn main() -> anyhow::Result<()> {
         ("--turn", args.turn),
         ("--graft", args.graft),
         ("--fall-side", args.fall_side.unwrap_or(0.5)),
+        ("--fall-floor", args.fall_floor.unwrap_or(0.0)),
         ("--low-t-share", args.low_t_share),
         ("--name-dropout", args.name_dropout),
         ("--branch-dropout", args.branch_dropout),
@@ -358,6 +365,7 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.turn = args.turn;
     cfg.augment.graft = args.graft;
     cfg.augment.fall_side = args.fall_side;
+    cfg.augment.fall_floor = args.fall_floor;
     cfg.augment.yaw = args.yaw_degrees > 0.0;
     // 180 maps to π exactly, so the full turn keeps its old random draws.
     cfg.augment.yaw_range = if args.yaw_degrees >= 180.0 {

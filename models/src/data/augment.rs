@@ -72,6 +72,14 @@ pub struct AugmentOptions {
     /// ([`usual_fall_sign`]: a quadruped onto its left side, a biped backwards), or `None`
     /// for either way with equal odds (the draws of runs from before the option).
     pub fall_side: Option<f32>,
+    /// When set, each rig's fall probability follows its own clips ([`rig_fall`]): `fall`
+    /// times `floor + (1 − floor)·share / mean share`, where `share` is the share of the
+    /// rig's frames that turn the whole body ([`super::rigid::turned_share`]). `None`: every
+    /// rig falls with probability `fall`. Why: one rate for all rigs is learnt as part of
+    /// every rig's distribution, so rigs that never fall (crabs, snakes) sample falls as
+    /// often as dinosaurs do. The caller sets `fall` per rig ([`rig_fall`]); [`augment`]
+    /// reads `fall` only.
+    pub fall_floor: Option<f32>,
     /// Probability that a sample's pose turns as a whole about the vertical through its root
     /// ([`turn_pose`], 30°–120° either way): attacks and spins swing whole bodies round
     /// (an unseen dinosaur's attack turns it by 100°), which the small training yaw of the
@@ -97,6 +105,7 @@ impl Default for AugmentOptions {
             tilt_sigma: 0.3,
             fall: 0.0,
             fall_side: None,
+            fall_floor: None,
             turn: 0.0,
             graft: 0.0,
         }
@@ -365,6 +374,25 @@ pub fn proportion_scales(parents: &[Option<usize>], sigma: f32, rng: &mut impl R
     scales
 }
 
+/// The largest fall probability [`rig_fall`] gives a rig (unless `fall` itself is larger):
+/// a rig that turns in most of its frames still trains mostly on its own poses.
+pub const RIG_FALL_CAP: f32 = 0.5;
+
+/// A rig's fall probability under [`AugmentOptions::fall_floor`]: `fall·(floor + (1 −
+/// floor)·share / mean_share)`, within `[0, max(fall, RIG_FALL_CAP)]`. `share` is the rig's
+/// share of turned frames and `mean_share` the mean the batches see (family-balanced), so the
+/// mean probability over a batch stays near `fall`. With no turned frames anywhere
+/// (`mean_share` 0) every rig gets `fall`.
+pub fn rig_fall(fall: f32, floor: f32, share: f32, mean_share: f32) -> f32 {
+    // A NaN mean (no usable frames) counts as no turned frames.
+    if mean_share.is_nan() || mean_share <= 0.0 {
+        return fall;
+    }
+    let floor = floor.clamp(0.0, 1.0);
+    (fall * (floor + (1.0 - floor) * share.max(0.0) / mean_share))
+        .clamp(0.0, RIG_FALL_CAP.max(fall))
+}
+
 /// Applies the random augmentations of `opts` to `sample` and returns the yaw it applied (the
 /// caller rotates anything else that depends on direction).
 pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -> f32 {
@@ -543,6 +571,22 @@ mod tests {
         let mut s = chain();
         assert_eq!(augment(&mut s, &opts(0.0), &mut rng), 0.0);
         assert_eq!(s, chain());
+    }
+
+    #[test]
+    fn the_rig_fall_follows_the_rig_share_with_a_floor_and_a_cap() {
+        // A rig at the mean share gets the global rate, whatever the floor.
+        assert!((rig_fall(0.1, 0.0, 0.08, 0.08) - 0.1).abs() < 1e-6);
+        assert!((rig_fall(0.1, 0.3, 0.08, 0.08) - 0.1).abs() < 1e-6);
+        // A rig that never turns gets the floor's part only.
+        assert_eq!(rig_fall(0.1, 0.0, 0.0, 0.08), 0.0);
+        assert!((rig_fall(0.1, 0.25, 0.0, 0.08) - 0.025).abs() < 1e-6);
+        // Twice the mean share, twice the rate (floor 0), and never past the cap.
+        assert!((rig_fall(0.1, 0.0, 0.16, 0.08) - 0.2).abs() < 1e-6);
+        assert_eq!(rig_fall(0.1, 0.0, 1.0, 0.01), RIG_FALL_CAP);
+        // No turned frames anywhere, or a NaN mean: the global rate.
+        assert_eq!(rig_fall(0.1, 0.0, 0.0, 0.0), 0.1);
+        assert_eq!(rig_fall(0.1, 0.0, 0.0, f32::NAN), 0.1);
     }
 
     #[test]

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ema::Ema;
 use super::optim::{AdamW, AdamWConfig};
-use crate::data::augment::{AugmentOptions, Sample, augment};
+use crate::data::augment::{AugmentOptions, Sample, augment, rig_fall};
 use crate::data::builder::{Dataset, RigRecord};
 use crate::data::split::Split;
 use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
@@ -333,6 +333,9 @@ pub struct Trainer {
     /// Training rigs grouped by family (indices into `rigs`).
     families: Vec<Vec<usize>>,
     rigs: Vec<RigRecord>,
+    /// Each training rig's fall probability (`cfg.augment.fall` for all of them unless
+    /// `cfg.augment.fall_floor` is set; see [`rig_fall_probabilities`]).
+    rig_falls: Vec<f32>,
     dev: Vec<RigRecord>,
     dir: PathBuf,
     /// Wall seconds spent training so far.
@@ -364,7 +367,8 @@ impl Trainer {
         for (i, r) in rigs.iter().enumerate() {
             by_family.entry(r.family.as_str()).or_default().push(i);
         }
-        let families = by_family.into_values().collect();
+        let families: Vec<Vec<usize>> = by_family.into_values().collect();
+        let rig_falls = rig_fall_probabilities(&rigs, &families, &cfg.augment);
         let want = model_feature_dim(cfg.name_features);
         if cfg.model.feature_dim != want {
             return Err(TrainError::Data(format!(
@@ -401,6 +405,7 @@ impl Trainer {
             ema,
             families,
             rigs,
+            rig_falls,
             dev,
             dir: dir.to_path_buf(),
             wall_s: 0.0,
@@ -416,14 +421,16 @@ impl Trainer {
         self.opt.step
     }
 
-    /// Turns a stored rig and one of its frames into network inputs after augmentation.
+    /// Turns a stored rig and one of its frames into network inputs, augmented and with the
+    /// feature dropouts when `augment` is given (training rows), as stored otherwise.
     fn row(
         &self,
         rig: &RigRecord,
         frame: usize,
         rng: &mut ChaCha8Rng,
-        train: bool,
+        augment_with: Option<&AugmentOptions>,
     ) -> Result<(RigCondition, Vec<Vec3>), TrainError> {
+        let train = augment_with.is_some();
         let mut s = Sample {
             rest: rig.rest.iter().map(|p| Vec3::from_array(*p)).collect(),
             parents: rig.parents.clone(),
@@ -438,8 +445,8 @@ impl Trainer {
                 .map(|p| Vec3::from_array(*p))
                 .collect(),
         };
-        if train {
-            augment(&mut s, &self.cfg.augment, rng);
+        if let Some(opts) = augment_with {
+            augment(&mut s, opts, rng);
             if rng.random::<f32>() < self.cfg.mesh_dropout {
                 s.mesh = None;
             }
@@ -478,10 +485,15 @@ impl Trainer {
         let mut rows = Vec::with_capacity(self.cfg.batch);
         for _ in 0..self.cfg.batch {
             let fam = &self.families[rng.random_range(0..self.families.len())];
-            let rig = &self.rigs[fam[rng.random_range(0..fam.len())]];
+            let index = fam[rng.random_range(0..fam.len())];
+            let rig = &self.rigs[index];
             let clip = &rig.clips[rng.random_range(0..rig.clips.len())];
             let frame = clip.start + rng.random_range(0..clip.len);
-            rows.push(self.row(rig, frame, rng, true)?);
+            let opts = AugmentOptions {
+                fall: self.rig_falls[index],
+                ..self.cfg.augment.clone()
+            };
+            rows.push(self.row(rig, frame, rng, Some(&opts))?);
         }
         let levels = self.cfg.model.timesteps as u32;
         let low = self.cfg.low_t_levels.clamp(1, levels);
@@ -645,7 +657,7 @@ impl Trainer {
             let rows: Vec<_> = (0..4)
                 .map(|i| {
                     let frame = (i * 7919 + k * 104_729) % rig.offsets.len();
-                    self.row(rig, frame, &mut rng, false)
+                    self.row(rig, frame, &mut rng, None)
                 })
                 .collect::<Result<_, _>>()?;
             let t = (0..rows.len())
@@ -796,6 +808,48 @@ impl Trainer {
 }
 
 /// The state of the checkpoint in `dir`, or `None` when there is none.
+/// Each rig's fall probability: `opts.fall` for every rig, or, with `opts.fall_floor` set,
+/// [`rig_fall`] of the rig's share of turned frames against the mean share the batches see
+/// (family uniform, then rig uniform, as [`Trainer::draw`] draws them).
+pub fn rig_fall_probabilities(
+    rigs: &[RigRecord],
+    families: &[Vec<usize>],
+    opts: &AugmentOptions,
+) -> Vec<f32> {
+    let Some(floor) = opts.fall_floor else {
+        return vec![opts.fall; rigs.len()];
+    };
+    let shares: Vec<f32> = rigs
+        .iter()
+        .map(|r| crate::data::rigid::turned_share(&r.rest, &r.offsets))
+        .collect();
+    let members: Vec<&Vec<usize>> = families.iter().filter(|f| !f.is_empty()).collect();
+    let mean_share = members
+        .iter()
+        .map(|f| f.iter().map(|&i| shares[i]).sum::<f32>() / f.len() as f32)
+        .sum::<f32>()
+        / members.len().max(1) as f32;
+    let falls: Vec<f32> = shares
+        .iter()
+        .map(|&share| rig_fall(opts.fall, floor, share, mean_share))
+        .collect();
+    for (r, (share, p)) in rigs.iter().zip(shares.iter().zip(&falls)) {
+        tracing::debug!(rig = %r.path, share, fall = p, "fall probability");
+    }
+    let expected = members
+        .iter()
+        .map(|f| f.iter().map(|&i| falls[i]).sum::<f32>() / f.len() as f32)
+        .sum::<f32>()
+        / members.len().max(1) as f32;
+    let (lo, hi) = falls
+        .iter()
+        .fold((f32::INFINITY, 0f32), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    eprintln!(
+        "falls follow the rig (floor {floor}): mean turned share {mean_share:.4}, fall probability {lo:.3}–{hi:.3}, {expected:.3} per row on average"
+    );
+    falls
+}
+
 fn read_checkpoint_state(dir: &Path) -> Result<Option<CheckpointState>, TrainError> {
     let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else {
         return Ok(None);
@@ -872,6 +926,74 @@ mod tests {
         }
         // The shifted draw is monotone in u.
         assert!(up.windows(2).all(|w| w[0] <= w[1]));
+    }
+
+    /// A 4-node rig of `family` with `frames` frames, the first `turned` of them rolled by
+    /// 1.2 rad about X (the rest unposed). Its nodes are not coplanar: a planar rig's fit is
+    /// degenerate and counts as unturned ([`crate::data::rigid::polar`]).
+    fn rolling_rig(family: &str, frames: usize, turned: usize) -> RigRecord {
+        let rest = vec![
+            [0.0, 0.5, 0.0],
+            [0.0, 0.5, 0.4],
+            [0.1, 0.0, 0.0],
+            [-0.1, 0.0, 0.4],
+        ];
+        let q = glam::Quat::from_rotation_x(1.2);
+        let rolled: Vec<[f32; 3]> = rest
+            .iter()
+            .map(|p| {
+                let p = Vec3::from_array(*p);
+                (q * p - p).to_array()
+            })
+            .collect();
+        RigRecord {
+            path: format!("{family}.glb"),
+            family: family.into(),
+            lineage: family.into(),
+            split: Split::Train,
+            parents: vec![None, Some(0), Some(0), Some(1)],
+            rest: rest.clone(),
+            mesh: None,
+            clips: Vec::new(),
+            offsets: (0..frames)
+                .map(|i| {
+                    if i < turned {
+                        rolled.clone()
+                    } else {
+                        vec![[0.0; 3]; 4]
+                    }
+                })
+                .collect(),
+            names: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn falls_follow_each_rig_turned_share_when_asked() {
+        // Family "a": one rig turning in half its frames. Family "b": two rigs that never
+        // turn. The batches' mean share is (0.5 + 0) / 2.
+        let rigs = vec![
+            rolling_rig("a", 10, 5),
+            rolling_rig("b", 10, 0),
+            rolling_rig("b", 4, 0),
+        ];
+        let families = vec![vec![0], vec![1, 2]];
+        let mut opts = AugmentOptions {
+            fall: 0.1,
+            ..AugmentOptions::default()
+        };
+        assert_eq!(
+            rig_fall_probabilities(&rigs, &families, &opts),
+            vec![0.1; 3]
+        );
+        opts.fall_floor = Some(0.0);
+        let falls = rig_fall_probabilities(&rigs, &families, &opts);
+        assert!((falls[0] - 0.2).abs() < 1e-6, "{falls:?}");
+        assert_eq!(&falls[1..], &[0.0, 0.0]);
+        opts.fall_floor = Some(0.5);
+        let falls = rig_fall_probabilities(&rigs, &families, &opts);
+        assert!((falls[0] - 0.15).abs() < 1e-6, "{falls:?}");
+        assert!((falls[1] - 0.05).abs() < 1e-6, "{falls:?}");
     }
 
     /// A 3-node chain 0 → 1 → 2 along +Y with bones of 0.2, plus a 0.001 stub bone (node 3)
