@@ -421,8 +421,9 @@ impl Trainer {
         self.opt.step
     }
 
-    /// Turns a stored rig and one of its frames into network inputs, augmented and with the
-    /// feature dropouts when `augment` is given (training rows), as stored otherwise.
+    /// Turns a stored rig and one of its frames into network inputs: augmented with
+    /// `augment_with`, and with the feature dropouts, when it is given (training rows); as
+    /// stored otherwise (the dev loss).
     fn row(
         &self,
         rig: &RigRecord,
@@ -807,10 +808,9 @@ impl Trainer {
     }
 }
 
-/// The state of the checkpoint in `dir`, or `None` when there is none.
 /// Each rig's fall probability: `opts.fall` for every rig, or, with `opts.fall_floor` set,
 /// [`rig_fall`] of the rig's share of turned frames against the mean share the batches see
-/// (family uniform, then rig uniform, as [`Trainer::draw`] draws them).
+/// (a family uniformly, then one of its rigs, as the trainer draws them).
 pub fn rig_fall_probabilities(
     rigs: &[RigRecord],
     families: &[Vec<usize>],
@@ -850,6 +850,7 @@ pub fn rig_fall_probabilities(
     falls
 }
 
+/// The state of the checkpoint in `dir`, or `None` when there is none.
 fn read_checkpoint_state(dir: &Path) -> Result<Option<CheckpointState>, TrainError> {
     let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else {
         return Ok(None);
