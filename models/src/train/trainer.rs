@@ -823,12 +823,7 @@ pub fn rig_fall_probabilities(
         .iter()
         .map(|r| crate::data::rigid::turned_share(&r.rest, &r.offsets))
         .collect();
-    let members: Vec<&Vec<usize>> = families.iter().filter(|f| !f.is_empty()).collect();
-    let mean_share = members
-        .iter()
-        .map(|f| f.iter().map(|&i| shares[i]).sum::<f32>() / f.len() as f32)
-        .sum::<f32>()
-        / members.len().max(1) as f32;
+    let mean_share = family_mean(families, &shares);
     let falls: Vec<f32> = shares
         .iter()
         .map(|&share| rig_fall(opts.fall, floor, share, mean_share))
@@ -836,11 +831,7 @@ pub fn rig_fall_probabilities(
     for (r, (share, p)) in rigs.iter().zip(shares.iter().zip(&falls)) {
         tracing::debug!(rig = %r.path, share, fall = p, "fall probability");
     }
-    let expected = members
-        .iter()
-        .map(|f| f.iter().map(|&i| falls[i]).sum::<f32>() / f.len() as f32)
-        .sum::<f32>()
-        / members.len().max(1) as f32;
+    let expected = family_mean(families, &falls);
     let (lo, hi) = falls
         .iter()
         .fold((f32::INFINITY, 0f32), |(lo, hi), &p| (lo.min(p), hi.max(p)));
@@ -848,6 +839,17 @@ pub fn rig_fall_probabilities(
         "falls follow the rig (floor {floor}): mean turned share {mean_share:.4}, fall probability {lo:.3}–{hi:.3}, {expected:.3} per row on average"
     );
     falls
+}
+
+/// The mean of per-rig `values` as family-balanced batches see it: the mean over the
+/// non-empty families of each family's mean (0 with no families).
+fn family_mean(families: &[Vec<usize>], values: &[f32]) -> f32 {
+    let members: Vec<&Vec<usize>> = families.iter().filter(|f| !f.is_empty()).collect();
+    members
+        .iter()
+        .map(|f| f.iter().map(|&i| values[i]).sum::<f32>() / f.len() as f32)
+        .sum::<f32>()
+        / members.len().max(1) as f32
 }
 
 /// The state of the checkpoint in `dir`, or `None` when there is none.
