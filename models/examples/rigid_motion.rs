@@ -2,11 +2,12 @@
 //! rigs fall.
 //!
 //! Every frame is fitted with the rigid motion (rotation about the rest centroid, then a
-//! shift) that best maps the rest pose onto it (the polar factor of the cross-covariance).
+//! shift) that best maps the rest pose onto it (`data::rigid::fit_rigid`, Horn's quaternion form).
 //! Per dev rig it prints the ground truth's total variance (the FSD's `tr Σ`) and the shares
 //! of it that the rigid part and the non-rigid rest carry (the two may sum past 100 %: they
 //! are correlated), with each clip's share. Given a model, it does the same for 200 DDIM-25
-//! samples per rig, so a missing whole-body motion shows as a small rigid share.
+//! samples per rig at the card's η (`common::ddim_offsets`; η 0 before session 30), so a
+//! missing whole-body motion shows as a small rigid share.
 //!
 //! ```text
 //! cargo build --release -p vips-models --example rigid_motion

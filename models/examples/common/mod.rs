@@ -24,8 +24,11 @@ pub fn dataset_and_model(model_dir: &std::path::Path) -> anyhow::Result<(Dataset
     Ok((dataset()?, weights::load_dir(model_dir, &Device::Cpu)?))
 }
 
-/// `count` DDIM-25 (η = 0) samples of the rig `r` from `loaded`, seeded by `seed`, as node
-/// offsets from rest in the normalised frame (σ_P applied).
+/// `count` DDIM-25 samples of the rig `r` from `loaded` at its card's η (what the service and
+/// `vips-eval` sample with; before session 30 this was η 0, which falls far more often on
+/// some rigs, so the diagnostics' variances did not match `vips-eval`'s spread), seeded by
+/// `seed`, as node offsets from rest in the normalised frame (σ_P applied). Plain sampler,
+/// no bone guidance: `vips-eval`'s `vips-plain` rows.
 // Each example compiles its own copy of this module, and not every example samples.
 #[allow(dead_code)]
 pub fn ddim_offsets(
@@ -43,7 +46,7 @@ pub fn ddim_offsets(
         count,
         Sampler::Ddim {
             steps: 25,
-            eta: 0.0,
+            eta: loaded.card.meta.ddim_eta,
             shift: 1.0,
         },
         seed,

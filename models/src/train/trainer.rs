@@ -932,8 +932,7 @@ mod tests {
     }
 
     /// A 4-node rig of `family` with `frames` frames, the first `turned` of them rolled by
-    /// 1.2 rad about X (the rest unposed). Its nodes are not coplanar: a planar rig's fit is
-    /// degenerate and counts as unturned ([`crate::data::rigid::polar`]).
+    /// 1.2 rad about X (the rest unposed).
     fn rolling_rig(family: &str, frames: usize, turned: usize) -> RigRecord {
         let rest = vec![
             [0.0, 0.5, 0.0],
