@@ -6,7 +6,7 @@
 //! Per dev rig it prints the ground truth's total variance (the FSD's `tr Σ`) and the shares
 //! of it that the rigid part and the non-rigid rest carry (the two may sum past 100 %: they
 //! are correlated), with each clip's share. Given a model, it does the same for 200 DDIM-25
-//! samples per rig at the card's η (`common::ddim_offsets`; η 0 before session 30), so a
+//! samples per rig at η 1 (`common::DIAGNOSTIC_ETA`; η 0 before session 30), so a
 //! missing whole-body motion shows as a small rigid share.
 //!
 //! ```text

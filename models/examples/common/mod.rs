@@ -24,11 +24,17 @@ pub fn dataset_and_model(model_dir: &std::path::Path) -> anyhow::Result<(Dataset
     Ok((dataset()?, weights::load_dir(model_dir, &Device::Cpu)?))
 }
 
-/// `count` DDIM-25 samples of the rig `r` from `loaded` at its card's η (what the service and
-/// `vips-eval` sample with; before session 30 this was η 0, which falls far more often on
-/// some rigs, so the diagnostics' variances did not match `vips-eval`'s spread), seeded by
+/// The DDIM η of the diagnostics' samples: the η of every dev table since session 10
+/// (`vips-eval --eta 1`) and of the shipped card. Not the card's own η, which a dev run's
+/// card leaves at `vips-train`'s default of 0. Before session 30 the diagnostics sampled at
+/// η 0, which falls far more often on some rigs (the Crab: 3.35 times its ground truth's
+/// variance, against 0.71 at η 1), so their variances did not match `vips-eval`'s spread.
+#[allow(dead_code)]
+pub const DIAGNOSTIC_ETA: f32 = 1.0;
+
+/// `count` DDIM-25 samples at [`DIAGNOSTIC_ETA`] of the rig `r` from `loaded`, seeded by
 /// `seed`, as node offsets from rest in the normalised frame (σ_P applied). Plain sampler,
-/// no bone guidance: `vips-eval`'s `vips-plain` rows.
+/// no bone guidance: with `vips-eval`'s seed these are its `vips-plain` rows.
 // Each example compiles its own copy of this module, and not every example samples.
 #[allow(dead_code)]
 pub fn ddim_offsets(
@@ -46,7 +52,7 @@ pub fn ddim_offsets(
         count,
         Sampler::Ddim {
             steps: 25,
-            eta: loaded.card.meta.ddim_eta,
+            eta: DIAGNOSTIC_ETA,
             shift: 1.0,
         },
         seed,
