@@ -9,150 +9,68 @@
 
 use glam::{Mat3, Quat, Vec3};
 
+use crate::rig::kinematics::{kabsch, top_eigenvector};
+
 /// The whole-body turn, in radians, beyond which a frame counts as turned (a fall, a roll, a
 /// rear-up), as `examples/rigid_motion` has always counted it.
 pub const TURN_THRESHOLD: f32 = 0.5;
-
-/// The rotation `R` that maximises `tr(Rᵀ m)` for a cross-covariance `m = Σ y xᵀ` of centred
-/// point pairs (x ↦ y), so the least-squares rotation of the x onto the y. Horn's closed form
-/// (1987): the unit quaternion of the largest eigenvalue of a symmetric 4×4 matrix built from
-/// `m`, found by Jacobi rotations in f64. Unlike the polar factor it is defined for every `m`:
-/// a coplanar set of nodes (a fish's vertical skeleton, a snake lying flat) still fits its
-/// turn. Where the best rotation is not unique (a collinear set can spin about its line; `m`
-/// = 0 fits every rotation) it returns the smallest of the best ones, so such a set at rest
-/// fits as unturned.
-pub fn best_rotation(m: Mat3) -> Mat3 {
-    // s[a][b] = Σ x_a y_b.
-    let s = |a: usize, b: usize| f64::from(m.col(a)[b]);
-    let (sxx, sxy, sxz) = (s(0, 0), s(0, 1), s(0, 2));
-    let (syx, syy, syz) = (s(1, 0), s(1, 1), s(1, 2));
-    let (szx, szy, szz) = (s(2, 0), s(2, 1), s(2, 2));
-    let n = [
-        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-    ];
-    let (values, vectors) = jacobi(n);
-    let top = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let scale = values.iter().map(|v| v.abs()).fold(0.0, f64::max);
-    // The eigenvectors whose eigenvalue ties the largest span every best fit; the identity's
-    // projection onto that span is the best fit nearest to no turn. TIE only absorbs
-    // rounding: near-lines are made exact lines before this (`fit_rigid`).
-    const TIE: f64 = 1e-6;
-    let tied: Vec<usize> = (0..4).filter(|&k| top - values[k] <= TIE * scale).collect();
-    let mut q = [0.0f64; 4];
-    for &k in &tied {
-        let w = vectors[0][k];
-        for (i, qi) in q.iter_mut().enumerate() {
-            *qi += w * vectors[i][k];
-        }
-    }
-    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if norm < 1e-6 {
-        // No best fit is near the identity (a half turn): any one of them will do.
-        let k = tied[0];
-        q = [vectors[0][k], vectors[1][k], vectors[2][k], vectors[3][k]];
-    }
-    let quat = Quat::from_xyzw(q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32).normalize();
-    Mat3::from_quat(quat)
-}
-
-/// Eigenvalues and eigenvectors (as columns) of a small symmetric matrix, by cyclic Jacobi
-/// rotations; 3×3 and 4×4 converge to f64 precision in a handful of sweeps.
-fn jacobi<const N: usize>(mut a: [[f64; N]; N]) -> ([f64; N], [[f64; N]; N]) {
-    let mut v = [[0.0; N]; N];
-    for (i, row) in v.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for _ in 0..50 {
-        let off: f64 = (0..N)
-            .flat_map(|i| (0..N).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[i][j] * a[i][j])
-            .sum();
-        let diag: f64 = (0..N).map(|i| a[i][i] * a[i][i]).sum();
-        if off <= 1e-30 * diag.max(1e-300) {
-            break;
-        }
-        for p in 0..N {
-            for q in p + 1..N {
-                if a[p][q] == 0.0 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                // A ← Jᵀ A J, V ← V J for the rotation J in the (p, q) plane.
-                for row in a.iter_mut().chain(v.iter_mut()) {
-                    let (xp, xq) = (row[p], row[q]);
-                    row[p] = c * xp - s * xq;
-                    row[q] = s * xp + c * xq;
-                }
-                let (rp, rq) = (a[p], a[q]);
-                a[p] = std::array::from_fn(|k| c * rp[k] - s * rq[k]);
-                a[q] = std::array::from_fn(|k| s * rp[k] + c * rq[k]);
-            }
-        }
-    }
-    (std::array::from_fn(|i| a[i][i]), v)
-}
 
 /// The mean of `p` (the origin for an empty set).
 pub fn centroid(p: &[Vec3]) -> Vec3 {
     p.iter().copied().sum::<Vec3>() / p.len().max(1) as f32
 }
 
-/// Largest ratio of a rest set's second principal variance to its first at which
-/// [`fit_rigid`] takes the set as a line (its nodes within about 3 % of the line's length of
-/// it). Why: the spin of a nearly straight chain about itself is fixed only by how its nodes
-/// leave the line, and a fish's spine leaves it by 0.2 %: fitted as it is, a bend of the
-/// tail read as a spin, and 98 % of a swimming fish's frames counted as turned.
+/// Largest ratio of a rest set's second covariance invariant to its trace squared (about its
+/// second principal variance over its first, for a set close to a line) at which
+/// [`fit_rigid`] takes the set as a line: nodes within about 3 % of the line's length of it.
+/// Why: the spin of a nearly straight chain about itself is fixed only by how its nodes leave
+/// the line, and a fish's spine leaves it by 0.2 %: fitted as it is, a bend of the tail read
+/// as a spin, and 98 % of a swimming fish's frames counted as turned.
 pub const LINE_RATIO: f64 = 1e-3;
 
 /// The rigid motion that best maps `rest` onto `pose` (least squares): the rotation about the
-/// rest centroid ([`best_rotation`]), and the centroid's shift. A rest set within
-/// [`LINE_RATIO`] of a line is fitted as that line, so its unobservable spin about itself is
-/// the smallest one (none).
+/// rest centroid and the centroid's shift. The rotation is Horn's closed form (the
+/// kinematics solver's [`kabsch`]), so it is defined for every set: a coplanar one (a snake
+/// lying flat) still fits its turn, and a frame whose best orthogonal fit would be a
+/// reflection still gets the best rotation. Where the best rotation is not unique it is the
+/// smallest one: a set at a single point fits the identity, and a rest set within
+/// [`LINE_RATIO`] of a line is fitted as that line, whose spin about itself is none.
 pub fn fit_rigid(rest: &[Vec3], pose: &[Vec3]) -> (Mat3, Vec3) {
     let (rc, pc) = (centroid(rest), centroid(pose));
     let line = principal_line(rest, rc);
-    let mut h = Mat3::ZERO;
-    for (a, b) in rest.iter().zip(pose) {
-        let mut x = *a - rc;
-        if let Some(u) = line {
-            x = u * x.dot(u);
-        }
-        let y = *b - pc;
-        h += Mat3::from_cols(y * x.x, y * x.y, y * x.z);
-    }
-    (best_rotation(h), pc - rc)
+    let pairs: Vec<(Vec3, Vec3, f32)> = rest
+        .iter()
+        .zip(pose)
+        .map(|(a, b)| {
+            let x = *a - rc;
+            let x = line.map_or(x, |u| u * x.dot(u));
+            (x, *b - pc, 1.0)
+        })
+        .collect();
+    (Mat3::from_quat(kabsch(&pairs)), pc - rc)
 }
 
 /// The direction of the set `p` (centred on `c`) when it is within [`LINE_RATIO`] of a line.
 fn principal_line(p: &[Vec3], c: Vec3) -> Option<Vec3> {
-    let mut cov = [[0.0f64; 3]; 3];
+    let mut cov = [[0.0f64; 4]; 4];
     for q in p {
         let x = (*q - c).to_array().map(f64::from);
-        for (i, row) in cov.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v += x[i] * x[j];
+        for i in 0..3 {
+            for j in 0..3 {
+                cov[i][j] += x[i] * x[j];
             }
         }
     }
-    let (values, vectors) = jacobi(cov);
-    let mut order = [0, 1, 2];
-    order.sort_by(|&i, &j| values[j].total_cmp(&values[i]));
-    let (top, second) = (values[order[0]], values[order[1]]);
-    (top > 0.0 && second <= LINE_RATIO * top).then(|| {
-        let k = order[0];
-        Vec3::new(
-            vectors[0][k] as f32,
-            vectors[1][k] as f32,
-            vectors[2][k] as f32,
-        )
-        .normalize()
-    })
+    let trace = cov[0][0] + cov[1][1] + cov[2][2];
+    let minor = |i: usize, j: usize| cov[i][i] * cov[j][j] - cov[i][j] * cov[j][i];
+    let second = minor(0, 1) + minor(0, 2) + minor(1, 2);
+    if trace <= 0.0 || second > LINE_RATIO * trace * trace {
+        return None;
+    }
+    // The padded fourth row and column are zero, below every variance of the other three.
+    let v = top_eigenvector(cov);
+    let u = Vec3::new(v[0] as f32, v[1] as f32, v[2] as f32);
+    (u.length_squared() > 0.0).then(|| u.normalize())
 }
 
 /// The angle, in radians, of the whole-body rotation that best maps `rest` onto `pose`.
@@ -235,7 +153,6 @@ mod tests {
     #[test]
     fn a_degenerate_fit_is_the_identity() {
         let flat = vec![Vec3::ZERO; 4];
-        assert!(best_rotation(Mat3::ZERO).abs_diff_eq(Mat3::IDENTITY, 1e-6));
         assert!(fit_rigid(&flat, &flat).0.abs_diff_eq(Mat3::IDENTITY, 1e-6));
         assert!(fit_rigid(&[], &[]).0.abs_diff_eq(Mat3::IDENTITY, 1e-6));
     }
@@ -243,7 +160,8 @@ mod tests {
     #[test]
     fn coplanar_and_collinear_sets_fit_their_turn() {
         // A flat skeleton (every node at y = 0, like a snake lying down) turned by 1.1 rad
-        // about X: the polar factor of its rank-2 covariance was undefined before Horn's form.
+        // about X: the Newton polar factor used before session 30 returned the identity for
+        // its rank-2 covariance.
         let flat = vec![
             Vec3::new(0.0, 0.0, 0.0),
             Vec3::new(0.3, 0.0, 0.1),

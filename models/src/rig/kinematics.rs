@@ -295,8 +295,9 @@ fn invert(m: &Mat4, joint: usize) -> Result<Mat4, KinematicsError> {
 }
 
 /// Weighted Kabsch fit by Horn's quaternion method: the rotation `q` maximising
-/// `Σ w · b · (q a)` over unit direction pairs `(a, b, w)`, with a tiny pull towards identity
-/// ([`KABSCH_REST_BIAS`]) that only breaks ties.
+/// `Σ w · b · (q a)` over vector pairs `(a, b, w)` (unit directions in the pose solver, centred
+/// node positions in `data::rigid`), with a tiny pull towards identity ([`KABSCH_REST_BIAS`])
+/// that only breaks ties.
 pub(crate) fn kabsch(pairs: &[(Vec3, Vec3, f32)]) -> Quat {
     let mut s = DMat3::ZERO;
     let mut total = 0.0f64;
@@ -336,7 +337,7 @@ fn rotate_columns(m: &mut [[f64; 4]; 4], p: usize, q: usize, c: f64, s: f64) {
 }
 
 /// The eigenvector of the largest eigenvalue of a symmetric 4×4 matrix (cyclic Jacobi).
-fn top_eigenvector(mut a: [[f64; 4]; 4]) -> [f64; 4] {
+pub(crate) fn top_eigenvector(mut a: [[f64; 4]; 4]) -> [f64; 4] {
     let mut v = [[0.0f64; 4]; 4];
     for (i, row) in v.iter_mut().enumerate() {
         row[i] = 1.0;
