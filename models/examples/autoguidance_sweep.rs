@@ -21,7 +21,7 @@
 mod common;
 
 use anyhow::{Context, ensure};
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use models::diffusion::Sampler;
 use models::net::PreparedRig;
 use models::net::weights::{self, LoadedModel};
@@ -36,17 +36,11 @@ fn predict_pair(
     rows: usize,
     t: usize,
 ) -> anyhow::Result<[Vec<f32>; 2]> {
-    let out = |(m, prep): (&LoadedModel, &PreparedRig)| -> anyhow::Result<Vec<f32>> {
-        let n = prep.len();
-        let xt = Tensor::from_vec(x.to_vec(), (rows, n, 3), &Device::Cpu)?;
-        let tt = Tensor::from_vec(vec![t as f32; rows], rows, &Device::Cpu)?;
-        let preps = vec![prep; rows];
-        let y = m
-            .model
-            .forward_with(&preps, &xt, &tt, None, m.model.ops())?;
-        Ok(y.flatten_all()?.to_vec1()?)
-    };
-    Ok([out(models[0])?, out(models[1])?])
+    let [(good, pg), (bad, pb)] = models;
+    Ok([
+        common::predict_x0(good, pg, x, rows, t)?,
+        common::predict_x0(bad, pb, x, rows, t)?,
+    ])
 }
 
 /// `rows` samples of one rig under weight `w`, from the noise streams the engine would draw

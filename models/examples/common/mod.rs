@@ -4,6 +4,7 @@
 use candle_core::Device;
 use models::data::{BuildOptions, Dataset, RigRecord, load_or_build};
 use models::diffusion::{self, Sampler};
+use models::net::PreparedRig;
 use models::net::weights::{self, LoadedModel};
 use std::sync::Arc;
 
@@ -64,6 +65,26 @@ pub fn ddim_offsets(
                 .collect()
         })
         .collect())
+}
+
+/// The model's x̂0 (`rows × n × 3`, in units of σ_P) for states `x` of one rig at timestep
+/// `t`: one batched forward with the model's own kernels, no self-conditioning input.
+#[allow(dead_code)]
+pub fn predict_x0(
+    loaded: &LoadedModel,
+    prep: &PreparedRig,
+    x: &[f32],
+    rows: usize,
+    t: usize,
+) -> anyhow::Result<Vec<f32>> {
+    let n = prep.len();
+    let xt = candle_core::Tensor::from_vec(x.to_vec(), (rows, n, 3), &Device::Cpu)?;
+    let tt = candle_core::Tensor::from_vec(vec![t as f32; rows], rows, &Device::Cpu)?;
+    let preps = vec![prep; rows];
+    let y = loaded
+        .model
+        .forward_with(&preps, &xt, &tt, None, loaded.model.ops())?;
+    Ok(y.flatten_all()?.to_vec1()?)
 }
 
 /// One dev rig set up for scoring samples as `vips-eval` scores them: its ground-truth poses,
