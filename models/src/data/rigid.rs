@@ -190,7 +190,7 @@ mod tests {
         // A nearly straight spine (a fish's: nodes off the line by 0.1 % of its length) that
         // bends sideways, head and tail together (no tip of the line as a whole). Its spin
         // about its own line is noise, not a turn: fitted as it is, this bend reads as a
-        // spin of 1.56 rad.
+        // spin of about 1.5 rad.
         let spine: Vec<Vec3> = (0..6)
             .map(|i| {
                 Vec3::new(
