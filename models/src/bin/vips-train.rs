@@ -155,6 +155,10 @@ struct Args {
     /// 2 puts the median level two thirds of the way up).
     #[arg(long, default_value_t = 1.0)]
     t_shift: f32,
+    /// The same shift for the rows whose pose turns the whole body by more than 0.5 rad
+    /// (falls, real or augmented); the other rows keep `--t-shift`. 1 is off.
+    #[arg(long, default_value_t = 1.0)]
+    turned_t_shift: f32,
     /// Give every node's token its bone as the noisy pose has it (length error and direction),
     /// so the network can see and undo the last noise level's bone stretch.
     #[arg(long)]
@@ -267,11 +271,15 @@ fn main() -> anyhow::Result<()> {
         "--low-t-levels {} is not in 1..=100",
         args.low_t_levels
     );
-    anyhow::ensure!(
-        args.t_shift.is_finite() && (0.1..=10.0).contains(&args.t_shift),
-        "--t-shift {} is not in [0.1, 10]",
-        args.t_shift
-    );
+    for (flag, shift) in [
+        ("--t-shift", args.t_shift),
+        ("--turned-t-shift", args.turned_t_shift),
+    ] {
+        anyhow::ensure!(
+            shift.is_finite() && (0.1..=10.0).contains(&shift),
+            "{flag} {shift} is not in [0.1, 10]"
+        );
+    }
     anyhow::ensure!(
         args.procedural <= 1000,
         "--procedural {} is more seeds than the 1000 allowed",
@@ -359,6 +367,7 @@ fn main() -> anyhow::Result<()> {
     cfg.low_t_share = args.low_t_share;
     cfg.low_t_levels = args.low_t_levels;
     cfg.t_shift = args.t_shift;
+    cfg.turned_t_shift = args.turned_t_shift;
     cfg.augment.tilt = args.tilt;
     cfg.augment.tilt_sigma = args.tilt_sigma;
     cfg.augment.fall = args.fall;

@@ -23,6 +23,7 @@ use super::ema::Ema;
 use super::optim::{AdamW, AdamWConfig};
 use crate::data::augment::{AugmentOptions, Sample, augment, rig_fall};
 use crate::data::builder::{Dataset, RigRecord};
+use crate::data::rigid::{TURN_THRESHOLD, turn_angle};
 use crate::data::split::Split;
 use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
 use crate::net::{BranchDropout, Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
@@ -98,6 +99,14 @@ pub struct TrainConfig {
     /// the held-out rigs' samples stay near rest. Older checkpoints load as 1.
     #[serde(default = "default_t_shift")]
     pub t_shift: f32,
+    /// Shift of the timestep draw ([`shifted_level`]) for the rows whose pose, as augmented,
+    /// turns the whole body by more than [`TURN_THRESHOLD`]; the other rows keep
+    /// [`TrainConfig::t_shift`]. 1 is off. Why: an unseen rig's turned frames keep their turn
+    /// in the network's x̂0 to t 35–50 and lose it by t 65–80, while the training rigs keep
+    /// it to t 80 (`examples/fall_mode_check`), so the turn is decided at levels that a
+    /// uniform draw gives few turned rows. Older checkpoints load as 1.
+    #[serde(default = "default_t_shift")]
+    pub turned_t_shift: f32,
     /// Give the network each node's joint-name features ([`crate::features::names`]); the
     /// model's `feature_dim` must then be [`model_feature_dim`]`(true)`. Older checkpoints
     /// load as false.
@@ -142,6 +151,7 @@ impl Default for TrainConfig {
             low_t_share: 0.0,
             low_t_levels: default_low_t_levels(),
             t_shift: default_t_shift(),
+            turned_t_shift: default_t_shift(),
             name_features: false,
             name_dropout: 0.0,
             branch_dropout: 0.0,
@@ -174,6 +184,38 @@ pub fn shifted_level(u: f32, shift: f32, levels: u32) -> u32 {
     let v = shift * u / (1.0 + (shift - 1.0) * u);
     // The cast saturates, and the clamp keeps u = 1 (or rounding up) on the top level.
     ((v * levels as f32) as u32).min(levels.saturating_sub(1))
+}
+
+/// Whether a training row's pose (`rest` plus `x0`·`sigma_p`, in the rig's normalised frame)
+/// turns the whole body by more than [`TURN_THRESHOLD`].
+fn row_turned(rest: &[[f32; 3]], x0: &[Vec3], sigma_p: f32) -> bool {
+    let rest: Vec<Vec3> = rest.iter().map(|p| Vec3::from_array(*p)).collect();
+    let pose: Vec<Vec3> = rest
+        .iter()
+        .zip(x0)
+        .map(|(r, o)| *r + *o * sigma_p)
+        .collect();
+    turn_angle(&rest, &pose) > TURN_THRESHOLD
+}
+
+/// The training noise level of one row, of `levels`: a `low_t_share` of rows from the lowest
+/// `low_t_levels`, the rest under `turned_t_shift` when the row is `turned`, else under
+/// `t_shift` (a uniform draw at 1).
+fn draw_level(cfg: &TrainConfig, turned: bool, levels: u32, rng: &mut ChaCha8Rng) -> u32 {
+    let low = cfg.low_t_levels.clamp(1, levels);
+    let shift = if turned {
+        cfg.turned_t_shift
+    } else {
+        cfg.t_shift
+    };
+    // Guarded so that runs without the options draw the numbers they always drew.
+    if cfg.low_t_share > 0.0 && rng.random::<f32>() < cfg.low_t_share {
+        rng.random_range(0..low)
+    } else if shift != 1.0 {
+        shifted_level(rng.random::<f32>(), shift, levels)
+    } else {
+        rng.random_range(0..levels)
+    }
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
@@ -497,17 +539,13 @@ impl Trainer {
             rows.push(self.row(rig, frame, rng, Some(&opts))?);
         }
         let levels = self.cfg.model.timesteps as u32;
-        let low = self.cfg.low_t_levels.clamp(1, levels);
-        let t: Vec<u32> = (0..rows.len())
-            .map(|_| {
-                // Guarded so that runs without the option draw the numbers they always drew.
-                if self.cfg.low_t_share > 0.0 && rng.random::<f32>() < self.cfg.low_t_share {
-                    rng.random_range(0..low)
-                } else if self.cfg.t_shift != 1.0 {
-                    shifted_level(rng.random::<f32>(), self.cfg.t_shift, levels)
-                } else {
-                    rng.random_range(0..levels)
-                }
+        let t: Vec<u32> = rows
+            .iter()
+            .map(|(cond, x0)| {
+                // Guarded so that runs without the option do the work they always did.
+                let turned = self.cfg.turned_t_shift != 1.0
+                    && row_turned(cond.rest(), x0, self.meta.sigma_p);
+                draw_level(&self.cfg, turned, levels, rng)
             })
             .collect();
         self.assemble(rows, t, rng)
@@ -996,6 +1034,41 @@ mod tests {
         let falls = rig_fall_probabilities(&rigs, &families, &opts);
         assert!((falls[0] - 0.15).abs() < 1e-6, "{falls:?}");
         assert!((falls[1] - 0.05).abs() < 1e-6, "{falls:?}");
+    }
+
+    #[test]
+    fn turned_rows_draw_their_level_under_their_own_shift() {
+        let rig = rolling_rig("a", 2, 1);
+        let sigma_p = 0.5;
+        let x0 = |frame: usize| -> Vec<Vec3> {
+            rig.offsets[frame]
+                .iter()
+                .map(|o| Vec3::from_array(*o) / sigma_p)
+                .collect()
+        };
+        assert!(row_turned(&rig.rest, &x0(0), sigma_p));
+        assert!(!row_turned(&rig.rest, &x0(1), sigma_p));
+        let mean_level = |cfg: &TrainConfig, turned: bool| -> f64 {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            (0..2000)
+                .map(|_| f64::from(draw_level(cfg, turned, 100, &mut rng)))
+                .sum::<f64>()
+                / 2000.0
+        };
+        let mut cfg = TrainConfig::default();
+        // Off (the default): turned rows draw exactly what every row always drew.
+        let mut a = ChaCha8Rng::seed_from_u64(3);
+        let mut b = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..100 {
+            assert_eq!(
+                draw_level(&cfg, true, 100, &mut a),
+                b.random_range(0..100u32)
+            );
+        }
+        cfg.turned_t_shift = 3.0;
+        let (turned, still) = (mean_level(&cfg, true), mean_level(&cfg, false));
+        assert!(turned > 65.0, "turned rows' mean level {turned}");
+        assert!((still - 49.5).abs() < 3.0, "other rows' mean level {still}");
     }
 
     /// A 3-node chain 0 → 1 → 2 along +Y with bones of 0.2, plus a 0.001 stub bone (node 3)
