@@ -9,9 +9,15 @@
 //! Per level it prints the share of x̂0 still turned past the threshold and their mean turn
 //! against the frames' own.
 //!
+//! With `--augmented` it probes the trainer's own kind of fall instead: the rig's unturned
+//! frames (up to 64) rolled onto their usual side by 76.5° (the middle of the fall
+//! augmentation's 63°–90°, [`models::data::augment::fall_pose`]). That separates two
+//! failures on an unseen skeleton: not recognising a rolled pose at all, and not recognising
+//! its real falls, whose articulation (a curled death pose) the augmentation does not make.
+//!
 //! ```text
 //! cargo build --release -p vips-models --example fall_mode_check
-//! RAYON_NUM_THREADS=1 target/release/examples/fall_mode_check MODEL_DIR [--rig SUBSTRING]
+//! RAYON_NUM_THREADS=1 target/release/examples/fall_mode_check MODEL_DIR [--rig SUBSTRING] [--augmented]
 //! ```
 //! Reads `../shared/data/rigs` through the dataset cache in `cache/`; the dev rigs unless
 //! `--rig` names others (any split).
@@ -19,6 +25,7 @@ mod common;
 
 use anyhow::Context;
 use glam::Vec3;
+use models::data::augment::{Sample, fall_pose, usual_fall_sign};
 use models::data::rigid::{TURN_THRESHOLD, turn_angle};
 use models::data::split::Split;
 use rand::SeedableRng;
@@ -29,12 +36,15 @@ use rand_distr::{Distribution, StandardNormal};
 const LEVELS: [usize; 8] = [2, 10, 20, 35, 50, 65, 80, 95];
 /// At most this many turned frames per rig (evenly spaced through them).
 const MAX_FRAMES: usize = 64;
+/// The roll of `--augmented`, in radians: the middle of the trainer's fall angles.
+const AUGMENTED_FALL: f32 = 0.425 * std::f32::consts::PI;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args
         .first()
-        .context("usage: fall_mode_check MODEL_DIR [--rig SUBSTRING]")?;
+        .context("usage: fall_mode_check MODEL_DIR [--rig SUBSTRING] [--augmented]")?;
+    let augmented = args.iter().any(|a| a == "--augmented");
     let filter = args
         .iter()
         .position(|a| a == "--rig")
@@ -61,17 +71,34 @@ fn main() -> anyhow::Result<()> {
                 .map(|(a, b)| *a + Vec3::from_array(*b))
                 .collect()
         };
-        let turned: Vec<&Vec<[f32; 3]>> = r
-            .offsets
-            .iter()
-            .filter(|o| turn_angle(&rest, &posed(o)) > TURN_THRESHOLD)
-            .collect();
+        let is_turned = |o: &Vec<[f32; 3]>| turn_angle(&rest, &posed(o)) > TURN_THRESHOLD;
+        // The probed frames: the rig's turned ones, or its unturned ones rolled onto their side.
+        let turned: Vec<Vec<[f32; 3]>> = if augmented {
+            let sign = usual_fall_sign(&rest);
+            r.offsets
+                .iter()
+                .filter(|o| !is_turned(o))
+                .map(|o| {
+                    let mut s = Sample {
+                        rest: rest.clone(),
+                        parents: r.parents.clone(),
+                        mesh: None,
+                        names: None,
+                        offsets: o.iter().map(|v| Vec3::from_array(*v)).collect(),
+                    };
+                    fall_pose(&mut s, sign * AUGMENTED_FALL);
+                    s.offsets.iter().map(|v| v.to_array()).collect()
+                })
+                .collect()
+        } else {
+            r.offsets.iter().filter(|o| is_turned(o)).cloned().collect()
+        };
         if turned.is_empty() {
             println!("{name:<20} no turned frames");
             continue;
         }
         let step = turned.len().div_ceil(MAX_FRAMES);
-        let frames: Vec<&Vec<[f32; 3]>> = turned.iter().step_by(step).copied().collect();
+        let frames: Vec<&Vec<[f32; 3]>> = turned.iter().step_by(step).collect();
         let rows = frames.len();
         let gt_turn = frames
             .iter()

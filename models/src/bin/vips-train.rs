@@ -194,8 +194,10 @@ struct Args {
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// The DDIM η written into the model card as the weights' default sampler setting, in
-    /// [0, 1] (chosen by evaluating the dev run: `vips-eval --sampler ddim --eta E`).
-    #[arg(long, default_value_t = 0.0)]
+    /// [0, 1] (chosen by evaluating the dev run: `vips-eval --sampler ddim --eta E`). The
+    /// default is 1, the η every dev table scores and the shipped card keeps, so that a dev
+    /// run's card samples as its table was scored (before session 31 it was 0).
+    #[arg(long, default_value_t = 1.0)]
     ddim_eta: f32,
     /// The DDIM plan shift written into the model card as the weights' default, in
     /// [0.1, 10]; 1 is even spacing (chosen by evaluating the dev run:
