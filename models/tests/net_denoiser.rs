@@ -174,6 +174,32 @@ fn fused_and_differentiable_ops_agree() {
 }
 
 #[test]
+fn the_rigid_fit_input_agrees_across_ops_and_ignores_padding() {
+    let cfg = DenoiserConfig {
+        rigid_input_scale: 0.12,
+        ..small_config()
+    };
+    assert_fused_matches_differentiable(&cfg);
+    let (model, _vm) = random_model(&cfg, 31);
+    let small = model.prepare(&random_rig(7, cfg.feature_dim, 32)).unwrap();
+    let big = model.prepare(&random_rig(20, cfg.feature_dim, 33)).unwrap();
+    let (x1, t1) = batch(&[&small], 7, 34);
+    let (xb, _) = batch(&[&big], 20, 35);
+    // The padded row's centroid and fit must count its 7 nodes, not the 13 zeros after them.
+    let x = Tensor::cat(&[&x1.pad_with_zeros(1, 0, 13).unwrap(), &xb], 0).unwrap();
+    let t = Tensor::cat(&[&t1, &Tensor::new(&[40f32], &Device::Cpu).unwrap()], 0).unwrap();
+    let flat = |y: Tensor| -> Vec<f32> { y.flatten_all().unwrap().to_vec1().unwrap() };
+    for ops in [Ops::Differentiable, Ops::Fused] {
+        let one = flat(model.forward_with(&[&small], &x1, &t1, None, ops).unwrap());
+        let both = model
+            .forward_with(&[&small, &big], &x, &t, None, ops)
+            .unwrap();
+        let diff = max_abs_diff(&one, &flat(both.i((0, ..7, ..)).unwrap()));
+        assert!(diff < 1e-5, "{ops:?}: padding changed the output by {diff}");
+    }
+}
+
+#[test]
 fn sharded_forward_matches_the_single_threaded_one() {
     // With more than one compute thread, a fused forward of several rows runs as
     // concurrent single-threaded shards; it must give what one thread gives.
@@ -277,6 +303,16 @@ fn every_variable_gets_a_gradient_through_branch_dropout() {
 #[test]
 fn every_variable_gets_a_gradient_with_the_bone_input() {
     let cfg = DenoiserConfig {
+        bone_input_scale: 0.12,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
+#[test]
+fn every_variable_gets_a_gradient_with_the_rigid_fit_input() {
+    let cfg = DenoiserConfig {
+        rigid_input_scale: 0.12,
         bone_input_scale: 0.12,
         ..small_config()
     };

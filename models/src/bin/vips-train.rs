@@ -181,6 +181,11 @@ struct Args {
     /// tokens, turns the per-node prediction (`net::rigid`).
     #[arg(long)]
     rigid_motion: bool,
+    /// Give every node's token the noisy pose's best rigid fit to the rest pose: its move
+    /// under the fitted turn, and its offset with the turn taken out (skeleton-independent
+    /// evidence of a whole-body turn).
+    #[arg(long)]
+    rigid_input: bool,
     /// Train on the dev split too.
     #[arg(long)]
     include_dev: bool,
@@ -346,6 +351,9 @@ fn main() -> anyhow::Result<()> {
     }
     if args.rigid_motion {
         cfg.model.rigid_motion_scale = ds.sigma_p;
+    }
+    if args.rigid_input {
+        cfg.model.rigid_input_scale = ds.sigma_p;
     }
     cfg.model.spatial_buckets = args.spatial_buckets;
     cfg.model.height_relations = args.height_relations;

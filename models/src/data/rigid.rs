@@ -84,6 +84,13 @@ pub fn turn_angle(rest: &[Vec3], pose: &[Vec3]) -> f32 {
     }
 }
 
+/// Whether the pose `rest + offsets` (offsets in the rest pose's units, one per rest node)
+/// turns the whole body by more than [`TURN_THRESHOLD`].
+pub fn is_turned(rest: &[Vec3], offsets: impl IntoIterator<Item = Vec3>) -> bool {
+    let pose: Vec<Vec3> = rest.iter().zip(offsets).map(|(r, o)| *r + o).collect();
+    turn_angle(rest, &pose) > TURN_THRESHOLD
+}
+
 /// The share of a rig's frames (offsets from `rest`, in the rig's normalised frame) whose
 /// whole body turns by more than [`TURN_THRESHOLD`]; 0 for a rig without frames.
 pub fn turned_share(rest: &[[f32; 3]], frames: &[Vec<[f32; 3]>]) -> f32 {
@@ -93,14 +100,7 @@ pub fn turned_share(rest: &[[f32; 3]], frames: &[Vec<[f32; 3]>]) -> f32 {
     let rest: Vec<Vec3> = rest.iter().map(|p| Vec3::from_array(*p)).collect();
     let turned = frames
         .iter()
-        .filter(|offsets| {
-            let pose: Vec<Vec3> = rest
-                .iter()
-                .zip(offsets.iter())
-                .map(|(r, o)| *r + Vec3::from_array(*o))
-                .collect();
-            turn_angle(&rest, &pose) > TURN_THRESHOLD
-        })
+        .filter(|offsets| is_turned(&rest, offsets.iter().map(|o| Vec3::from_array(*o))))
         .count();
     turned as f32 / frames.len() as f32
 }

@@ -70,6 +70,12 @@ pub struct DenoiserConfig {
     /// `bone_input_scale`. 0 turns it off (weights saved before it existed).
     #[serde(default)]
     pub rigid_motion_scale: f32,
+    /// When > 0, every node's token also reads the noisy pose's best rigid fit to the rest
+    /// pose ([`super::Denoiser`]'s rigid-fit input): the node's move under the fitted turn,
+    /// and its noisy offset with the turn taken out. This is σ_P, as for
+    /// `bone_input_scale`. 0 turns it off (weights saved before it existed).
+    #[serde(default)]
+    pub rigid_input_scale: f32,
     /// When > 0, every node pair also gets a relation class for the distance between its two
     /// rest positions, in this many doubling buckets ([`super::relations::RelationKinds`]).
     /// 0 (weights saved before the option existed) keeps the topological relations only.
@@ -131,6 +137,7 @@ impl Default for DenoiserConfig {
             bone_input_scale: 0.0,
             self_condition: false,
             rigid_motion_scale: 0.0,
+            rigid_input_scale: 0.0,
             spatial_buckets: 0,
             height_relations: false,
         }
@@ -193,6 +200,7 @@ impl DenoiserConfig {
         for (field, v) in [
             ("bone_input_scale", self.bone_input_scale),
             ("rigid_motion_scale", self.rigid_motion_scale),
+            ("rigid_input_scale", self.rigid_input_scale),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, format!("{v} must be finite and ≥ 0"));
@@ -248,7 +256,12 @@ impl DenoiserConfig {
             + 2 * d * d // output projection
             + 2 * 2 * d * f; // FFN
         let sc = if self.self_condition { 2 * 3 * d } else { 0 };
-        let token = 2 * 3 * d + sc + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
+        let fit = if self.rigid_input_scale > 0.0 {
+            2 * super::denoiser::RIGID_INPUTS as u64 * d
+        } else {
+            0
+        };
+        let token = 2 * 3 * d + sc + fit + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
         let rigid = if self.rigid_motion_scale > 0.0 {
             super::rigid::RigidHead::flops_per_pose(self.d_model)
         } else {
@@ -274,6 +287,11 @@ impl DenoiserConfig {
             0
         };
         let sc = if self.self_condition { 3 * d + d } else { 0 };
+        let fit = if self.rigid_input_scale > 0.0 {
+            super::denoiser::RIGID_INPUTS * d + d
+        } else {
+            0
+        };
         let time = (2 * self.time_freqs * d + d) + (d * d + d);
         let layer = 2 * (2 * d) // two layer norms
             + (d * 3 * d + 3 * d) // qkv
@@ -287,7 +305,7 @@ impl DenoiserConfig {
         } else {
             0
         };
-        input + features + bone + sc + time + self.layers * layer + head + rigid
+        input + features + bone + sc + fit + time + self.layers * layer + head + rigid
     }
 }
 

@@ -37,6 +37,9 @@ fn shard_tokens() -> usize {
 /// Values per token of the bone input ([`DenoiserConfig::bone_input_scale`]).
 pub const BONE_INPUTS: usize = 10;
 
+/// Values per token of the rigid-fit input ([`DenoiserConfig::rigid_input_scale`]).
+pub const RIGID_INPUTS: usize = 6;
+
 /// Rest bones shorter than this (normalised units) give no bone input: their direction is
 /// noise.
 const BONE_FLOOR: f32 = 0.01;
@@ -174,10 +177,14 @@ impl PreparedRig {
 /// With [`DenoiserConfig::bone_input_scale`] set, a linear map `in_bone` of each node's bone
 /// as the noisy pose has it (`Denoiser::bone_inputs`) is added to its token.
 ///
+/// With [`DenoiserConfig::rigid_input_scale`] set, a linear map `in_rigid` of each node's
+/// place under the noisy pose's best rigid fit (`Denoiser::rigid_inputs`) is added too.
+///
 /// With [`DenoiserConfig::self_condition`] on, a linear map `in_sc` of the previous move's
 /// x̂0 for the node ([`Denoiser::forward_with`]; zeros when there is none) is added too.
 ///
-/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`, `in_sc`,
+/// Weight names (under the VarBuilder's prefix): `in_x`, `in_p`, `in_f`, `in_bone`,
+/// `in_rigid`, `in_sc`,
 /// `time1`, `time2`,
 /// `layers.{l}.{ln1,qkv,rel_q,rel_k,out,ln2,ff1,ff2}`, `final_ln`, `head1`, `head2`, and with
 /// the rigid-motion head `rigid1`, `rigid2`.
@@ -189,6 +196,8 @@ pub struct Denoiser {
     in_f: Option<Linear>,
     /// The bone input's embedding ([`BONE_INPUTS`] → d), when the config turns it on.
     in_bone: Option<Linear>,
+    /// The rigid-fit input's embedding ([`RIGID_INPUTS`] → d), when the config turns it on.
+    in_rigid: Option<Linear>,
     /// The self-conditioning input's embedding (3 → d), when the config turns it on.
     in_sc: Option<Linear>,
     time1: Linear,
@@ -230,6 +239,11 @@ impl Denoiser {
         } else {
             None
         };
+        let in_rigid = if cfg.rigid_input_scale > 0.0 {
+            Some(Linear::new(vb.pp("in_rigid"), RIGID_INPUTS, d)?)
+        } else {
+            None
+        };
         let in_sc = if cfg.self_condition {
             Some(Linear::new(vb.pp("in_sc"), 3, d)?)
         } else {
@@ -251,6 +265,7 @@ impl Denoiser {
             in_p: Linear::new(vb.pp("in_p"), 3, d - half)?,
             in_f,
             in_bone,
+            in_rigid,
             in_sc,
             time1: Linear::new(vb.pp("time1"), 2 * cfg.time_freqs, d)?,
             time2: Linear::new(vb.pp("time2"), d, d)?,
@@ -441,7 +456,7 @@ impl Denoiser {
         }
         let d = self.cfg.d_model;
         let ts: Vec<f32> = t.to_dtype(DType::F32)?.to_vec1()?;
-        let mut c_in = Vec::with_capacity(b);
+        let mut c_in: Vec<f32> = Vec::with_capacity(b);
         let mut c_skip = Vec::with_capacity(b);
         let mut c_out = Vec::with_capacity(b);
         for (i, &tv) in ts.iter().enumerate() {
@@ -454,11 +469,13 @@ impl Denoiser {
             c_out.push(co);
         }
         let col = |v: Vec<f32>| Tensor::from_vec(v, (b, 1, 1), &self.device);
+        // Kept as numbers for the rigid-fit input, which scales by c_in per row.
+        let c_in_rows = c_in.clone();
         let (c_in, c_skip, c_out) = (col(c_in)?, col(c_skip)?, col(c_out)?);
 
         // Timestep embedding [B, d].
-        // The bone input reads the naive clean estimate x_t/√ᾱ_t.
-        let inv_sqrt_ab = if self.in_bone.is_some() {
+        // The bone and rigid-fit inputs read the naive clean estimate x_t/√ᾱ_t.
+        let inv_sqrt_ab = if self.in_bone.is_some() || self.in_rigid.is_some() {
             ts.iter()
                 .map(|&t| {
                     let ab = self.schedule.alpha_bar_frac(t)?;
@@ -493,6 +510,10 @@ impl Denoiser {
             .broadcast_add(&rig_tokens)?
             .broadcast_add(&temb.unsqueeze(1)?)?
             .reshape((b * jmax, d))?;
+        if let Some(in_rigid) = &self.in_rigid {
+            let inputs = self.rigid_inputs(rows, x_t, &inv_sqrt_ab, &c_in_rows, jmax)?;
+            h = (h + in_rigid.forward(&inputs)?)?;
+        }
         if let Some(in_bone) = &self.in_bone {
             let inputs = self.bone_inputs(rows, x_t, inv_sqrt_ab, jmax)?;
             h = (h + in_bone.forward(&inputs)?)?;
@@ -632,6 +653,78 @@ impl Denoiser {
             .matmul(&undo.reshape((b, jmax, 3))?)?
             .reshape((n, 3))?;
         Ok(Tensor::cat(&[&err, &dir, &undo, &chain], 1)?)
+    }
+
+    /// The rigid-fit input of every token, `[B·Jmax, RIGID_INPUTS]`. Per row, R is the
+    /// rotation of the best rigid fit of the rest pose P onto the naive clean estimate
+    /// `P + σ_P·x̃` (`x̃ = x_t/√ᾱ_t`; [`crate::data::rigid::fit_rigid`]), and `a_j = P_j − P̄`
+    /// is node j's rest place about the rest centroid. The input is, in x units:
+    /// - `(Rᵀ − I)·a_j/σ_P + Rᵀ·(x̃_j − mean x̃)`, scaled by `c_in·√ᾱ_t` (so it has x_t's
+    ///   scale): the node's noisy offset with the fitted turn taken out, the articulation
+    ///   the pose has in the rest pose's own frame;
+    /// - `(R − I)·a_j/σ_P`: where the fitted turn alone moves the node.
+    ///
+    /// Zeros for padding. Why: `fall_mode_check --augmented` shows that the network keeps a
+    /// rolled pose of a training skeleton to t 80 but loses an unseen skeleton's roll by t
+    /// 65, so it reads a whole-body turn from skeleton-specific cues. The fit reads it the
+    /// same way for every skeleton. R is a constant of the gradient (guidance differentiates
+    /// through the rotated offsets, not through the fit itself).
+    fn rigid_inputs(
+        &self,
+        rows: &[&PreparedRig],
+        x_t: &Tensor,
+        inv_sqrt_ab: &[f32],
+        c_in: &[f32],
+        jmax: usize,
+    ) -> Result<Tensor, NetError> {
+        use glam::{Mat3, Vec3};
+        let b = rows.len();
+        let sigma = self.cfg.rigid_input_scale;
+        let xs: Vec<f32> = x_t.flatten_all()?.to_vec1()?;
+        let mut rot = vec![0f32; b * 9];
+        let mut turned = vec![0f32; b * jmax * 3];
+        let mut moved = vec![0f32; b * jmax * 3];
+        let mut mean_weight = vec![0f32; b * jmax];
+        let mut scale = vec![0f32; b];
+        for (i, r) in rows.iter().enumerate() {
+            let n = r.n.min(jmax);
+            let rest: Vec<Vec3> = r.rest[..n].iter().map(|p| Vec3::from_array(*p)).collect();
+            let pose: Vec<Vec3> = rest
+                .iter()
+                .enumerate()
+                .map(|(j, p)| {
+                    let k = (i * jmax + j) * 3;
+                    *p + Vec3::from_slice(&xs[k..k + 3]) * (sigma * inv_sqrt_ab[i])
+                })
+                .collect();
+            let (m, _) = crate::data::rigid::fit_rigid(&rest, &pose);
+            // Row-major R, so that a row vector times it is Rᵀ applied to the vector.
+            for (row, col) in (0..3).flat_map(|a| (0..3).map(move |c| (a, c))) {
+                rot[i * 9 + row * 3 + col] = m.col(col)[row];
+            }
+            let rc = crate::data::rigid::centroid(&rest);
+            let back: Mat3 = m.transpose();
+            for (j, p) in rest.iter().enumerate() {
+                let a = *p - rc;
+                let k = (i * jmax + j) * 3;
+                turned[k..k + 3].copy_from_slice(&((back * a - a) / sigma).to_array());
+                moved[k..k + 3].copy_from_slice(&((m * a - a) / sigma).to_array());
+                mean_weight[i * jmax + j] = 1.0 / n as f32;
+            }
+            scale[i] = c_in[i] / inv_sqrt_ab[i];
+        }
+        let dev = &self.device;
+        let col = |v: Vec<f32>| Tensor::from_vec(v, (b, 1, 1), dev);
+        let x = x_t.broadcast_mul(&col(inv_sqrt_ab.to_vec())?)?;
+        let weight = Tensor::from_vec(mean_weight, (b, jmax, 1), dev)?;
+        let mean = x.broadcast_mul(&weight)?.sum_keepdim(1)?;
+        let valid = weight.gt(0f32)?.to_dtype(DType::F32)?;
+        let centred = x.broadcast_sub(&mean)?.broadcast_mul(&valid)?;
+        let rotated = centred.matmul(&Tensor::from_vec(rot, (b, 3, 3), dev)?)?;
+        let turned = (rotated + Tensor::from_vec(turned, (b, jmax, 3), dev)?)?
+            .broadcast_mul(&col(scale)?)?;
+        let moved = Tensor::from_vec(moved, (b, jmax, 3), dev)?;
+        Ok(Tensor::cat(&[&turned, &moved], 2)?.reshape((b * jmax, RIGID_INPUTS))?)
     }
 
     /// The fused forward as `shards` concurrent single-threaded forwards over contiguous
@@ -831,6 +924,88 @@ fn masks(
 mod tests {
     use super::*;
     use candle_nn::VarMap;
+
+    #[test]
+    fn rigid_input_reads_the_turn_and_the_articulation_apart() {
+        use glam::{Quat, Vec3};
+        let sigma = 0.1f32;
+        let cfg = DenoiserConfig {
+            d_model: 16,
+            layers: 1,
+            heads: 2,
+            ffn: 16,
+            feature_dim: 0,
+            rigid_input_scale: sigma,
+            ..DenoiserConfig::default()
+        };
+        let varmap = VarMap::new();
+        let model = Denoiser::new(super::super::init::seeded(&varmap, 2, &Device::Cpu), &cfg)
+            .expect("model");
+        let rest = [
+            [0.0, 0.5, 0.0],
+            [0.0, 0.5, 0.4],
+            [0.1, 0.0, 0.0],
+            [-0.1, 0.0, 0.4],
+            [0.0, 0.8, 0.5],
+        ];
+        let parents = [None, Some(0), Some(0), Some(1), Some(1)];
+        let cond = RigCondition::new(&rest, &vec![vec![]; 5], &parents, &Device::Cpu).unwrap();
+        let prep = model.prepare(&cond).unwrap();
+        let rest: Vec<Vec3> = rest.iter().map(|p| Vec3::from_array(*p)).collect();
+        let rc = crate::data::rigid::centroid(&rest);
+        // x_t of a pose (padded to 6 nodes) whose naive estimate is the pose itself.
+        let x_of = |pose: &[Vec3]| -> Tensor {
+            let mut x = vec![0f32; 18];
+            for (j, (p, r)) in pose.iter().zip(&rest).enumerate() {
+                x[j * 3..j * 3 + 3].copy_from_slice(&((*p - *r) / sigma).to_array());
+            }
+            Tensor::from_vec(x, (1, 6, 3), &Device::Cpu).unwrap()
+        };
+        let inputs = |pose: &[Vec3]| -> Vec<Vec<f32>> {
+            model
+                .rigid_inputs(&[&prep], &x_of(pose), &[1.0], &[0.5], 6)
+                .unwrap()
+                .to_vec2()
+                .unwrap()
+        };
+        // A pure roll of 1.2 rad: the move part is the whole offset, the articulation none.
+        let q = Quat::from_rotation_z(1.2);
+        let rolled: Vec<Vec3> = rest.iter().map(|p| q * (*p - rc) + rc).collect();
+        let v = inputs(&rolled);
+        for (j, (p, r)) in rolled.iter().zip(&rest).enumerate() {
+            let want = (*p - *r) / sigma;
+            assert!(
+                Vec3::from_slice(&v[j][3..6]).abs_diff_eq(want, 1e-3),
+                "node {j}: {:?} against {want}",
+                v[j]
+            );
+            assert!(
+                v[j][..3].iter().all(|e| e.abs() < 1e-3),
+                "node {j}: {:?}",
+                v[j]
+            );
+        }
+        assert!(v[5].iter().all(|&e| e == 0.0), "padding reads nothing");
+        // A bent pose reads the same articulation however the whole body turns and shifts,
+        // and the articulation part is scaled by c_in·√ᾱ (here 0.5).
+        let mut bent = rest.clone();
+        bent[4] += Vec3::new(0.05, -0.03, 0.02);
+        bent[2] += Vec3::new(-0.02, 0.0, 0.04);
+        let q2 = Quat::from_euler(glam::EulerRot::XYZ, 1.4, -0.3, 0.7);
+        let turned: Vec<Vec3> = bent
+            .iter()
+            .map(|p| q2 * (*p - rc) + rc + Vec3::new(0.2, 0.1, -0.3))
+            .collect();
+        let (a, b) = (inputs(&bent), inputs(&turned));
+        for j in 0..5 {
+            let (a, b) = (Vec3::from_slice(&a[j][..3]), Vec3::from_slice(&b[j][..3]));
+            assert!(a.abs_diff_eq(b, 1e-3), "node {j}: {a} against {b}");
+        }
+        assert!(
+            Vec3::from_slice(&a[4][..3]).length() > 0.1,
+            "the bend is read"
+        );
+    }
 
     #[test]
     fn bone_input_reads_the_stretch_of_each_bone_and_nothing_at_roots() {

@@ -23,7 +23,7 @@ use super::ema::Ema;
 use super::optim::{AdamW, AdamWConfig};
 use crate::data::augment::{AugmentOptions, Sample, augment, rig_fall};
 use crate::data::builder::{Dataset, RigRecord};
-use crate::data::rigid::{TURN_THRESHOLD, turn_angle};
+use crate::data::rigid::is_turned;
 use crate::data::split::Split;
 use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
 use crate::net::{BranchDropout, Denoiser, DenoiserConfig, ModelMeta, Ops, RigCondition, weights};
@@ -100,7 +100,7 @@ pub struct TrainConfig {
     #[serde(default = "default_t_shift")]
     pub t_shift: f32,
     /// Shift of the timestep draw ([`shifted_level`]) for the rows whose pose, as augmented,
-    /// turns the whole body by more than [`TURN_THRESHOLD`]; the other rows keep
+    /// turns the whole body by more than [`crate::data::rigid::TURN_THRESHOLD`]; the other rows keep
     /// [`TrainConfig::t_shift`]. 1 is off. Why: an unseen rig's turned frames keep their turn
     /// in the network's x̂0 to t 35–50 and lose it by t 65–80, while the training rigs keep
     /// it to t 80 (`examples/fall_mode_check`), so the turn is decided at levels that a
@@ -187,15 +187,10 @@ pub fn shifted_level(u: f32, shift: f32, levels: u32) -> u32 {
 }
 
 /// Whether a training row's pose (`rest` plus `x0`·`sigma_p`, in the rig's normalised frame)
-/// turns the whole body by more than [`TURN_THRESHOLD`].
+/// turns the whole body by more than [`crate::data::rigid::TURN_THRESHOLD`].
 fn row_turned(rest: &[[f32; 3]], x0: &[Vec3], sigma_p: f32) -> bool {
     let rest: Vec<Vec3> = rest.iter().map(|p| Vec3::from_array(*p)).collect();
-    let pose: Vec<Vec3> = rest
-        .iter()
-        .zip(x0)
-        .map(|(r, o)| *r + *o * sigma_p)
-        .collect();
-    turn_angle(&rest, &pose) > TURN_THRESHOLD
+    is_turned(&rest, x0.iter().map(|o| *o * sigma_p))
 }
 
 /// The training noise level of one row, of `levels`: a `low_t_share` of rows from the lowest
@@ -903,14 +898,19 @@ fn read_checkpoint_state(dir: &Path) -> Result<Option<CheckpointState>, TrainErr
         })
 }
 
-/// Gives `requested` the bone-input scale of the checkpoint's `saved` config when both have
-/// the bone input on. The scale is the training data's σ_P, a constant of the data rather
+/// Gives `requested` the bone-input (and rigid-fit input) scale of the checkpoint's `saved`
+/// config when both have that input on. The scale is the training data's σ_P, a constant of the data rather
 /// than of the architecture; the weights learnt it, and resuming keeps the checkpoint's card
 /// (σ_P and feature statistics) too. Bone input on against off stays an architecture change,
 /// which resuming refuses.
 fn keep_trained_scale(requested: &mut DenoiserConfig, saved: &DenoiserConfig) {
-    if requested.bone_input_scale > 0.0 && saved.bone_input_scale > 0.0 {
-        requested.bone_input_scale = saved.bone_input_scale;
+    for (want, had) in [
+        (&mut requested.bone_input_scale, saved.bone_input_scale),
+        (&mut requested.rigid_input_scale, saved.rigid_input_scale),
+    ] {
+        if *want > 0.0 && had > 0.0 {
+            *want = had;
+        }
     }
 }
 
