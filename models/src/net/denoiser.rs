@@ -925,22 +925,33 @@ mod tests {
     use super::*;
     use candle_nn::VarMap;
 
-    #[test]
-    fn rigid_input_reads_the_turn_and_the_articulation_apart() {
-        use glam::{Quat, Vec3};
-        let sigma = 0.1f32;
+    /// A one-layer, width-16 model without features, with the given bone-input and
+    /// rigid-fit-input scales (0 = off).
+    fn tiny_model(bone: f32, rigid: f32, seed: u64) -> (Denoiser, VarMap) {
         let cfg = DenoiserConfig {
             d_model: 16,
             layers: 1,
             heads: 2,
             ffn: 16,
             feature_dim: 0,
-            rigid_input_scale: sigma,
+            bone_input_scale: bone,
+            rigid_input_scale: rigid,
             ..DenoiserConfig::default()
         };
         let varmap = VarMap::new();
-        let model = Denoiser::new(super::super::init::seeded(&varmap, 2, &Device::Cpu), &cfg)
-            .expect("model");
+        let model = Denoiser::new(
+            super::super::init::seeded(&varmap, seed, &Device::Cpu),
+            &cfg,
+        )
+        .expect("model");
+        (model, varmap)
+    }
+
+    #[test]
+    fn rigid_input_reads_the_turn_and_the_articulation_apart() {
+        use glam::{Quat, Vec3};
+        let sigma = 0.1f32;
+        let (model, _vm) = tiny_model(0.0, sigma, 2);
         let rest = [
             [0.0, 0.5, 0.0],
             [0.0, 0.5, 0.4],
@@ -1010,18 +1021,7 @@ mod tests {
     #[test]
     fn bone_input_reads_the_stretch_of_each_bone_and_nothing_at_roots() {
         let sigma = 0.1f32;
-        let cfg = DenoiserConfig {
-            d_model: 16,
-            layers: 1,
-            heads: 2,
-            ffn: 16,
-            feature_dim: 0,
-            bone_input_scale: sigma,
-            ..DenoiserConfig::default()
-        };
-        let varmap = VarMap::new();
-        let model = Denoiser::new(super::super::init::seeded(&varmap, 1, &Device::Cpu), &cfg)
-            .expect("model");
+        let (model, _vm) = tiny_model(sigma, 0.0, 1);
         // A chain 0 -> 1 -> 2 along +Y with 0.2 bones, and a 0.001 stub 2 -> 3.
         let rest = [
             [0.0, 0.0, 0.0],
