@@ -468,10 +468,10 @@ impl Denoiser {
             c_skip.push(cs);
             c_out.push(co);
         }
-        let col = |v: Vec<f32>| Tensor::from_vec(v, (b, 1, 1), &self.device);
-        // Kept as numbers for the rigid-fit input, which scales by c_in per row.
-        let c_in_rows = c_in.clone();
-        let (c_in, c_skip, c_out) = (col(c_in)?, col(c_skip)?, col(c_out)?);
+        let col = |v: &[f32]| Tensor::from_slice(v, (b, 1, 1), &self.device);
+        // `c_in_rows` stays as numbers for the rigid-fit input, which scales by c_in per row.
+        let (c_in_rows, c_skip, c_out) = (c_in, col(&c_skip)?, col(&c_out)?);
+        let c_in = col(&c_in_rows)?;
 
         // Timestep embedding [B, d].
         // The bone and rigid-fit inputs read the naive clean estimate x_t/√ᾱ_t.
