@@ -30,7 +30,7 @@
 mod common;
 use glam::{Quat, Vec3};
 use models::data::RigRecord;
-use models::data::rigid::{TURN_THRESHOLD, centroid, fit_rigid, turn_angle};
+use models::data::rigid::{RigidRest, TURN_THRESHOLD, centroid};
 use models::data::split::Split;
 use models::eval::{Baseline, geometric_mean, score, score_baselines};
 use rand::{Rng, SeedableRng};
@@ -62,9 +62,10 @@ fn rigid_shares(rest: &[Vec3], poses: &[Vec<Vec3>]) -> (f32, f32, f32) {
     let mut offsets = Vec::new();
     let mut rigid = Vec::new();
     let mut residual = Vec::new();
-    let rc = centroid(rest);
+    let fit = RigidRest::new(rest);
+    let rc = fit.centroid();
     for pose in poses {
-        let (r, shift) = fit_rigid(rest, pose);
+        let (r, shift) = fit.fit(pose);
         let o: Vec<Vec3> = pose.iter().zip(rest).map(|(p, a)| *p - *a).collect();
         let g: Vec<Vec3> = rest
             .iter()
@@ -182,10 +183,11 @@ fn main() -> anyhow::Result<()> {
             };
             let samples = posed(&rest, &common::ddim_offsets(loaded, r, 200, 7 + ri as u64)?);
             let (ts, rs, ns) = rigid_shares(&rest, &samples);
+            let fit = RigidRest::new(&rest);
             let turned = |poses: &[Vec<Vec3>]| {
                 poses
                     .iter()
-                    .filter(|s| turn_angle(&rest, s) > TURN_THRESHOLD)
+                    .filter(|s| fit.turn_angle(s) > TURN_THRESHOLD)
                     .count()
             };
             println!(
@@ -208,7 +210,7 @@ fn main() -> anyhow::Result<()> {
 /// of its last frame and of its most-turned frame, and the largest shift of the centroid.
 fn clip_turns(rigs: &[RigRecord], clip: &str) {
     for r in rigs {
-        let rest = vec3s(&r.rest);
+        let fit = RigidRest::new(&vec3s(&r.rest));
         let gt = frames(r);
         for c in r
             .clips
@@ -218,7 +220,7 @@ fn clip_turns(rigs: &[RigRecord], clip: &str) {
             let fits: Vec<(Vec3, f32, f32)> = gt[c.start..c.start + c.len]
                 .iter()
                 .map(|f| {
-                    let (rot, shift) = fit_rigid(&rest, f);
+                    let (rot, shift) = fit.fit(f);
                     let (axis, angle) = Quat::from_mat3(&rot).to_axis_angle();
                     (axis, angle, shift.length())
                 })
@@ -255,8 +257,8 @@ fn clip_turns(rigs: &[RigRecord], clip: &str) {
 fn library(rigs: &[RigRecord]) -> anyhow::Result<()> {
     let mut rotations = Vec::new();
     for r in rigs.iter().filter(|r| r.split == Split::Train) {
-        let rest = vec3s(&r.rest);
-        rotations.extend(frames(r).iter().map(|p| fit_rigid(&rest, p).0));
+        let fit = RigidRest::new(&vec3s(&r.rest));
+        rotations.extend(frames(r).iter().map(|p| fit.fit(p).0));
     }
     println!("{} training frames", rotations.len());
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);

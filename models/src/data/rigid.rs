@@ -35,19 +35,62 @@ pub const LINE_RATIO: f64 = 1e-3;
 /// reflection still gets the best rotation. Where the best rotation is not unique it is the
 /// smallest one: a set at a single point fits the identity, and a rest set within
 /// [`LINE_RATIO`] of a line is fitted as that line, whose spin about itself is none.
+///
+/// To fit many poses of one rest set, build its [`RigidRest`] once.
 pub fn fit_rigid(rest: &[Vec3], pose: &[Vec3]) -> (Mat3, Vec3) {
-    let (rc, pc) = (centroid(rest), centroid(pose));
-    let line = principal_line(rest, rc);
-    let pairs: Vec<(Vec3, Vec3, f32)> = rest
-        .iter()
-        .zip(pose)
-        .map(|(a, b)| {
-            let x = *a - rc;
-            let x = line.map_or(x, |u| u * x.dot(u));
-            (x, *b - pc, 1.0)
-        })
-        .collect();
-    (Mat3::from_quat(kabsch(&pairs)), pc - rc)
+    RigidRest::new(rest).fit(pose)
+}
+
+/// A rest set prepared for repeated [`fit_rigid`] fits: its centroid, every node's arm about
+/// it, and its principal line when it is within [`LINE_RATIO`] of one.
+///
+/// Why: these depend on the rest set only, and the denoiser's rigid-fit input fits every
+/// row of every forward against the same rig (the line test alone is a covariance and an
+/// eigenvector); the rig is prepared once per request instead.
+#[derive(Debug, Clone)]
+pub struct RigidRest {
+    centroid: Vec3,
+    arms: Vec<Vec3>,
+    line: Option<Vec3>,
+}
+
+impl RigidRest {
+    /// Prepares `rest` for fitting.
+    pub fn new(rest: &[Vec3]) -> Self {
+        let c = centroid(rest);
+        RigidRest {
+            centroid: c,
+            arms: rest.iter().map(|p| *p - c).collect(),
+            line: principal_line(rest, c),
+        }
+    }
+
+    /// The rest centroid.
+    pub fn centroid(&self) -> Vec3 {
+        self.centroid
+    }
+
+    /// Every rest node's place about the rest centroid.
+    pub fn arms(&self) -> &[Vec3] {
+        &self.arms
+    }
+
+    /// The rigid motion that best maps the rest set onto `pose` (see [`fit_rigid`]): the
+    /// rotation about the rest centroid and the centroid's shift. Nodes past the shorter of
+    /// the two sets are left out of the rotation.
+    pub fn fit(&self, pose: &[Vec3]) -> (Mat3, Vec3) {
+        let pc = centroid(pose);
+        let pairs: Vec<(Vec3, Vec3, f32)> = self
+            .arms
+            .iter()
+            .zip(pose)
+            .map(|(x, b)| {
+                let x = self.line.map_or(*x, |u| u * x.dot(u));
+                (x, *b - pc, 1.0)
+            })
+            .collect();
+        (Mat3::from_quat(kabsch(&pairs)), pc - self.centroid)
+    }
 }
 
 /// The direction of the set `p` (centred on `c`) when it is within [`LINE_RATIO`] of a line.
@@ -75,12 +118,20 @@ fn principal_line(p: &[Vec3], c: Vec3) -> Option<Vec3> {
 
 /// The angle, in radians, of the whole-body rotation that best maps `rest` onto `pose`.
 pub fn turn_angle(rest: &[Vec3], pose: &[Vec3]) -> f32 {
-    let angle = Quat::from_mat3(&fit_rigid(rest, pose).0).to_axis_angle().1;
-    // `to_axis_angle` may report the long way round (2π − θ) for the same rotation.
-    if angle > std::f32::consts::PI {
-        std::f32::consts::TAU - angle
-    } else {
-        angle
+    RigidRest::new(rest).turn_angle(pose)
+}
+
+impl RigidRest {
+    /// The angle, in radians (0 to π), of the whole-body rotation that best maps the rest set
+    /// onto `pose`.
+    pub fn turn_angle(&self, pose: &[Vec3]) -> f32 {
+        let angle = Quat::from_mat3(&self.fit(pose).0).to_axis_angle().1;
+        // `to_axis_angle` may report the long way round (2π − θ) for the same rotation.
+        if angle > std::f32::consts::PI {
+            std::f32::consts::TAU - angle
+        } else {
+            angle
+        }
     }
 }
 
@@ -98,9 +149,17 @@ pub fn turned_share(rest: &[[f32; 3]], frames: &[Vec<[f32; 3]>]) -> f32 {
         return 0.0;
     }
     let rest: Vec<Vec3> = rest.iter().map(|p| Vec3::from_array(*p)).collect();
+    let fit = RigidRest::new(&rest);
     let turned = frames
         .iter()
-        .filter(|offsets| is_turned(&rest, offsets.iter().map(|o| Vec3::from_array(*o))))
+        .filter(|offsets| {
+            let pose: Vec<Vec3> = rest
+                .iter()
+                .zip(offsets.iter())
+                .map(|(r, o)| *r + Vec3::from_array(*o))
+                .collect();
+            fit.turn_angle(&pose) > TURN_THRESHOLD
+        })
         .count();
     turned as f32 / frames.len() as f32
 }

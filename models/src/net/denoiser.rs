@@ -14,6 +14,7 @@ use super::fast::{self, RelIndex};
 use super::layers::{LayerNorm, Linear, Ops};
 use super::relations::RigCondition;
 use super::rigid::RigidHead;
+use crate::data::rigid::RigidRest;
 use crate::diffusion::Schedule;
 
 /// Most tokens per shard of a data-parallel fused forward (at least one row per shard):
@@ -70,6 +71,8 @@ pub struct PreparedRig {
     /// The rest lever arms of the rigid-motion head ([`super::rigid::rest_arms`]), when the
     /// model has one.
     rigid_arms: Option<Vec<[f32; 3]>>,
+    /// The rest pose prepared for the rigid-fit input's fits, when the model has that input.
+    rigid_rest: Option<RigidRest>,
 }
 
 /// The per-rig constants of [`Denoiser::bone_inputs`], computed once by
@@ -364,6 +367,14 @@ impl Denoiser {
                 .then(|| BoneConsts::new(cond.rest(), cond.parents(), self.cfg.bone_input_scale)),
             rigid_arms: (self.cfg.rigid_motion_scale > 0.0)
                 .then(|| super::rigid::rest_arms(cond.rest(), self.cfg.rigid_motion_scale)),
+            rigid_rest: (self.cfg.rigid_input_scale > 0.0).then(|| {
+                let rest: Vec<glam::Vec3> = cond
+                    .rest()
+                    .iter()
+                    .map(|p| glam::Vec3::from_array(*p))
+                    .collect();
+                RigidRest::new(&rest)
+            }),
         })
     }
 
@@ -688,27 +699,29 @@ impl Denoiser {
         let mut scale = vec![0f32; b];
         for (i, r) in rows.iter().enumerate() {
             let n = r.n.min(jmax);
-            let rest: Vec<Vec3> = r.rest[..n].iter().map(|p| Vec3::from_array(*p)).collect();
-            let pose: Vec<Vec3> = rest
+            let fit = r.rigid_rest.as_ref().ok_or_else(|| NetError::Input {
+                field: "rows",
+                msg: "a rig was prepared by a model without the rigid-fit input".into(),
+            })?;
+            let pose: Vec<Vec3> = r.rest[..n]
                 .iter()
                 .enumerate()
                 .map(|(j, p)| {
                     let k = (i * jmax + j) * 3;
-                    *p + Vec3::from_slice(&xs[k..k + 3]) * (sigma * inv_sqrt_ab[i])
+                    Vec3::from_array(*p)
+                        + Vec3::from_slice(&xs[k..k + 3]) * (sigma * inv_sqrt_ab[i])
                 })
                 .collect();
-            let (m, _) = crate::data::rigid::fit_rigid(&rest, &pose);
+            let (m, _) = fit.fit(&pose);
             // Row-major R, so that a row vector times it is Rᵀ applied to the vector.
             for (row, col) in (0..3).flat_map(|a| (0..3).map(move |c| (a, c))) {
                 rot[i * 9 + row * 3 + col] = m.col(col)[row];
             }
-            let rc = crate::data::rigid::centroid(&rest);
             let back: Mat3 = m.transpose();
-            for (j, p) in rest.iter().enumerate() {
-                let a = *p - rc;
+            for (j, a) in fit.arms()[..n].iter().enumerate() {
                 let k = (i * jmax + j) * 3;
-                turned[k..k + 3].copy_from_slice(&((back * a - a) / sigma).to_array());
-                moved[k..k + 3].copy_from_slice(&((m * a - a) / sigma).to_array());
+                turned[k..k + 3].copy_from_slice(&((back * *a - *a) / sigma).to_array());
+                moved[k..k + 3].copy_from_slice(&((m * *a - *a) / sigma).to_array());
                 mean_weight[i * jmax + j] = 1.0 / n as f32;
             }
             scale[i] = c_in[i] / inv_sqrt_ab[i];
