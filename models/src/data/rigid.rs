@@ -217,6 +217,28 @@ mod tests {
     }
 
     #[test]
+    fn one_prepared_rest_set_fits_many_poses_and_keeps_its_arms() {
+        let rest = rest();
+        let fit = RigidRest::new(&rest);
+        let c = centroid(&rest);
+        assert!(fit.centroid().abs_diff_eq(c, 1e-7));
+        for (a, p) in fit.arms().iter().zip(&rest) {
+            assert!(a.abs_diff_eq(*p - c, 1e-7));
+        }
+        // Reused over poses of different turns, it fits each as a fresh fit does.
+        for angle in [0.0f32, 0.4, 1.3, 2.9] {
+            let q = Quat::from_rotation_y(angle) * Quat::from_rotation_x(0.3);
+            let pose: Vec<Vec3> = rest.iter().map(|p| q * (*p - c) + c + Vec3::X).collect();
+            let (r, t) = fit.fit(&pose);
+            assert_eq!((r, t), fit_rigid(&rest, &pose));
+            assert!(r.abs_diff_eq(Mat3::from_quat(q), 1e-4), "{angle}: {r:?}");
+            assert!(t.abs_diff_eq(Vec3::X, 1e-5), "{angle}: {t:?}");
+            let expect = Quat::from_mat3(&Mat3::from_quat(q)).angle_between(Quat::IDENTITY);
+            assert!((fit.turn_angle(&pose) - expect).abs() < 1e-3, "{angle}");
+        }
+    }
+
+    #[test]
     fn coplanar_and_collinear_sets_fit_their_turn() {
         // A flat skeleton (every node at y = 0, like a snake lying down) turned by 1.1 rad
         // about X: the Newton polar factor used before session 30 returned the identity for
