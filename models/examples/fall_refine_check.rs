@@ -15,9 +15,15 @@
 //! samples turn as often): an upper bound that reads the held-out answer, for what knowing
 //! each unseen rig's fall rate would buy.
 //!
+//! `--plausibility` scores no samples. It rolls every plain sample, noises the rolled and the
+//! upright ones alike (the same noise) at each of `--levels`, and prints, per rig, the
+//! network's x̂0 error on the rolled poses over that on the upright ones, beside the rig's
+//! turned-frame share: whether the network itself can tell the rigs that fall from those
+//! that do not, without reading the held-out frames.
+//!
 //! ```text
 //! cargo build --release -p vips-models --example fall_refine_check
-//! RAYON_NUM_THREADS=1 target/release/examples/fall_refine_check MODEL_DIR [--share 0.1 | --oracle] [--levels 51,63,79]
+//! RAYON_NUM_THREADS=1 target/release/examples/fall_refine_check MODEL_DIR [--share 0.1 | --oracle | --plausibility] [--levels 51,63,79]
 //! ```
 
 mod common;
@@ -51,8 +57,9 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args
         .first()
-        .context("usage: fall_refine_check MODEL_DIR [--share P | --oracle] [--levels 51,63,79]")?;
+        .context("usage: fall_refine_check MODEL_DIR [--share P | --oracle | --plausibility] [--levels 51,63,79]")?;
     let oracle = args.iter().any(|a| a == "--oracle");
+    let plausibility = args.iter().any(|a| a == "--plausibility");
     let share: f32 = arg(&args, "--share", 0.1)?;
     let levels: Vec<usize> = arg(&args, "--levels", "51,63,79".to_string())?
         .split(',')
@@ -67,20 +74,25 @@ fn main() -> anyhow::Result<()> {
     let sp = loaded.card.meta.sigma_p;
     let schedule = loaded.model.schedule().clone();
     let moves = ddim_moves(&schedule, 25, common::DIAGNOSTIC_ETA, 1.0)?;
-    for &l in &levels {
+    for &l in levels.iter().filter(|_| !plausibility) {
         anyhow::ensure!(
             moves.iter().any(|m| m.model_t() == l),
             "level {l} is not a step of the DDIM-25 plan (99, 95, …, 3)"
         );
     }
-    if oracle {
+    if plausibility {
+        println!("x̂0 error of the rolled samples over the upright ones, per level");
+        println!("{:<20} {:>8} {}", "rig", "gt turn", header_levels(&levels));
+    } else if oracle {
         println!("share rolled: the rig's turned frames less its turned samples (oracle)");
     } else {
         println!("share rolled {share}");
     }
-    println!("columns: FSD ratio (samples turned > {TURN_THRESHOLD} rad, of {COUNT})");
-    let header: Vec<String> = levels.iter().map(|l| format!("from t{l}")).collect();
-    println!("{:<20} {:>14} {}", "rig", "plain", header.join("  "));
+    if !plausibility {
+        println!("columns: FSD ratio (samples turned > {TURN_THRESHOLD} rad, of {COUNT})");
+        let header: Vec<String> = levels.iter().map(|l| format!("from t{l}")).collect();
+        println!("{:<20} {:>14} {}", "rig", "plain", header.join("  "));
+    }
     let mut tallies = vec![common::Tally::default(); 1 + levels.len()];
     for sr in common::scored_dev_rigs(&ds)? {
         let r = sr.rig;
@@ -106,12 +118,14 @@ fn main() -> anyhow::Result<()> {
                 })
                 .count()
         };
-        let share = if oracle {
-            let gt = sr.gt.iter().filter(|f| {
-                let pose: Vec<Vec3> = f.iter().map(|p| Vec3::from_array(*p)).collect();
-                fit.turn_angle(&pose) > TURN_THRESHOLD
-            });
-            let gt_share = gt.count() as f32 / sr.gt.len().max(1) as f32;
+        let gt = sr.gt.iter().filter(|f| {
+            let pose: Vec<Vec3> = f.iter().map(|p| Vec3::from_array(*p)).collect();
+            fit.turn_angle(&pose) > TURN_THRESHOLD
+        });
+        let gt_share = gt.count() as f32 / sr.gt.len().max(1) as f32;
+        let share = if plausibility {
+            1.0
+        } else if oracle {
             (gt_share - turned(&base) as f32 / COUNT as f32).max(0.0)
         } else {
             share
@@ -141,6 +155,16 @@ fn main() -> anyhow::Result<()> {
             fall_pose(&mut s, side * angle);
             rows.push(i);
             rolled.extend(s.offsets.iter().flat_map(|o| (*o / sp).to_array()));
+        }
+        if plausibility {
+            let mut cells = Vec::new();
+            for &t in &levels {
+                let errs = paired_errors(&loaded, &prep, &base, &rolled, t, sr.seed)?;
+                cells.push(format!("{:>8.2}", errs.1 / errs.0));
+            }
+            let name = sr.name();
+            println!("{name:<20} {:>7.0}% {}", gt_share * 100.0, cells.join(" "));
+            continue;
         }
         let mut cells = vec![format!(
             "{:.3} ({:>3})",
@@ -174,9 +198,51 @@ fn main() -> anyhow::Result<()> {
         }
         println!("{:<20} {}", sr.name(), cells.join("  "));
     }
+    if plausibility {
+        return Ok(());
+    }
     println!("plain:      {}", tallies[0].summary()?);
     for (li, &level) in levels.iter().enumerate() {
         println!("from t{level:<3}:  {}", tallies[1 + li].summary()?);
     }
     Ok(())
+}
+
+/// `t12 t25 …`: the plausibility table's level columns.
+fn header_levels(levels: &[usize]) -> String {
+    levels
+        .iter()
+        .map(|l| format!("{:>8}", format!("t{l}")))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The mean squared x̂0 error (in units of σ_P) over the rows of `upright` and of `rolled`
+/// (the same rows rolled), each noised to level `t` with the same noise.
+fn paired_errors(
+    loaded: &models::net::weights::LoadedModel,
+    prep: &models::net::PreparedRig,
+    upright: &[f32],
+    rolled: &[f32],
+    t: usize,
+    seed: u64,
+) -> anyhow::Result<(f64, f64)> {
+    let a = loaded.model.schedule().alpha_bar(Some(t))?;
+    let (sa, sn) = (a.sqrt() as f32, (1.0 - a).sqrt() as f32);
+    let mut rng = ChaCha8Rng::seed_from_u64(30_000 + seed * 100 + t as u64);
+    let z: Vec<f32> = (0..upright.len())
+        .map(|_| StandardNormal.sample(&mut rng))
+        .collect();
+    let rows = upright.len() / (prep.len() * 3);
+    let err = |x0: &[f32]| -> anyhow::Result<f64> {
+        let xt: Vec<f32> = x0.iter().zip(&z).map(|(v, e)| sa * v + sn * e).collect();
+        let pred = common::predict_x0(loaded, prep, &xt, rows, t)?;
+        let sq: f64 = pred
+            .iter()
+            .zip(x0)
+            .map(|(p, v)| f64::from(p - v).powi(2))
+            .sum();
+        Ok(sq / x0.len().max(1) as f64)
+    };
+    Ok((err(upright)?, err(rolled)?))
 }
