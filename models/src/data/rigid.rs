@@ -91,6 +91,18 @@ impl RigidRest {
             .collect();
         (Mat3::from_quat(kabsch(&pairs)), pc - self.centroid)
     }
+
+    /// The angle, in radians (0 to π), of the whole-body rotation that best maps the rest set
+    /// onto `pose`.
+    pub fn turn_angle(&self, pose: &[Vec3]) -> f32 {
+        let angle = Quat::from_mat3(&self.fit(pose).0).to_axis_angle().1;
+        // `to_axis_angle` may report the long way round (2π − θ) for the same rotation.
+        if angle > std::f32::consts::PI {
+            std::f32::consts::TAU - angle
+        } else {
+            angle
+        }
+    }
 }
 
 /// The direction of the set `p` (centred on `c`) when it is within [`LINE_RATIO`] of a line.
@@ -119,20 +131,6 @@ fn principal_line(p: &[Vec3], c: Vec3) -> Option<Vec3> {
 /// The angle, in radians, of the whole-body rotation that best maps `rest` onto `pose`.
 pub fn turn_angle(rest: &[Vec3], pose: &[Vec3]) -> f32 {
     RigidRest::new(rest).turn_angle(pose)
-}
-
-impl RigidRest {
-    /// The angle, in radians (0 to π), of the whole-body rotation that best maps the rest set
-    /// onto `pose`.
-    pub fn turn_angle(&self, pose: &[Vec3]) -> f32 {
-        let angle = Quat::from_mat3(&self.fit(pose).0).to_axis_angle().1;
-        // `to_axis_angle` may report the long way round (2π − θ) for the same rotation.
-        if angle > std::f32::consts::PI {
-            std::f32::consts::TAU - angle
-        } else {
-            angle
-        }
-    }
 }
 
 /// Whether the pose `rest + offsets` (offsets in the rest pose's units, one per rest node)
