@@ -1,10 +1,11 @@
 //! vips-bench: speed of the pose denoiser and its samplers on this CPU.
 //!
-//! Runs a model of any size with random weights (or a trained one with `--weights DIR`) on a
-//! random tree rig and reports, as medians over `--repeats` runs: 10 poses DDPM-100 and
-//! DDIM-25 wall time, DDIM-25 throughput at several batch sizes, the analytic model FLOPs per
-//! pose-step, achieved GFLOP/s, a measured candle f32 GEMM peak (2048³) and the GEMM rate on
-//! the model's own shapes, and resident memory.
+//! Runs a model of any size with random weights (a trained one with `--weights DIR`, or random
+//! weights in a trained one's shape with `--like DIR`) on a random tree rig and reports, as
+//! medians over `--repeats` runs: 10 poses DDPM-100 and DDIM-25 wall time, DDIM-25
+//! throughput at several batch sizes, the analytic model FLOPs per pose-step, achieved
+//! GFLOP/s, a measured candle f32 GEMM peak (2048³) and the GEMM rate on the model's own
+//! shapes, and resident memory.
 //!
 //! The thread count is set before candle starts: candle's GEMM uses a rayon pool sized by
 //! RAYON_NUM_THREADS and its element-wise ops a barrier pool sized by CANDLE_NUM_THREADS
@@ -50,6 +51,15 @@ struct Args {
     /// Benchmark a trained model directory instead of random weights.
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Random weights with the architecture in this model directory's card (its
+    /// `model.json`) instead of the size flags: the cost of a trained model's shape with no
+    /// need for its weights. The work per step does not depend on the weights' values.
+    #[arg(long, conflicts_with = "weights")]
+    like: Option<PathBuf>,
+    /// With random weights, turn the rigid-fit input on (> 0, the σ_P it scales by) or off
+    /// (0), whatever the architecture says: an A/B of that input's cost on one shape.
+    #[arg(long, conflicts_with = "weights")]
+    rigid_input_scale: Option<f32>,
     /// Compute threads (sets RAYON_NUM_THREADS and CANDLE_NUM_THREADS).
     #[arg(long, default_value_t = 2)]
     threads: usize,
@@ -127,12 +137,12 @@ fn rss_kib(field: &str) -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
-/// A random tree: node i hangs under a random node among the previous four (long limbs with
-/// branches, like real skeletons).
 /// σ_P of a random-weight model's bone guidance (near the trained models' 0.116; it only
 /// scales the guidance's clip, not the work).
 const RANDOM_SIGMA_P: f32 = 0.1;
 
+/// A random tree: node i hangs under a random node among the previous four (long limbs with
+/// branches, like real skeletons).
 fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let f = model.config().feature_dim;
@@ -153,6 +163,45 @@ fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
         .collect();
     let cond = RigCondition::new(&rest, &feats, &parents, model.device())?;
     Ok(Arc::new(model.prepare(&cond)?))
+}
+
+/// The architecture, σ_P and label of a random-weight benchmark model: a trained model's card
+/// (`--like`) or the size flags, then `--rigid-input-scale` on top.
+fn random_shape(args: &Args) -> Result<(DenoiserConfig, f32, String)> {
+    let (mut cfg, sigma_p, mut label) = match &args.like {
+        Some(dir) => {
+            let path = dir.join(weights::CARD_FILE);
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+            let card: weights::ModelCard =
+                serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+            (
+                card.config,
+                card.meta.sigma_p,
+                format!("random weights shaped like {}", dir.display()),
+            )
+        }
+        None => (
+            DenoiserConfig {
+                d_model: args.d,
+                layers: args.layers,
+                heads: args.heads,
+                ffn: args.ffn,
+                feature_dim: args.features,
+                ..DenoiserConfig::default()
+            },
+            RANDOM_SIGMA_P,
+            "random weights".to_string(),
+        ),
+    };
+    if let Some(scale) = args.rigid_input_scale {
+        if !(scale.is_finite() && scale >= 0.0) {
+            bail!("--rigid-input-scale must be a finite number ≥ 0, got {scale}");
+        }
+        cfg.rigid_input_scale = scale;
+        label.push_str(&format!(", rigid-fit input scale {scale}"));
+    }
+    Ok((cfg, sigma_p, label))
 }
 
 /// A GEMM's rate: wall GFLOP/s of the fastest repeat (the least disturbed by other
@@ -267,19 +316,8 @@ fn main() -> Result<()> {
             (m.model, sigma_p, format!("trained model {}", dir.display()))
         }
         None => {
-            let cfg = DenoiserConfig {
-                d_model: args.d,
-                layers: args.layers,
-                heads: args.heads,
-                ffn: args.ffn,
-                feature_dim: args.features,
-                ..DenoiserConfig::default()
-            };
-            (
-                weights::random_model(&cfg, 1, &device)?,
-                RANDOM_SIGMA_P,
-                "random weights".to_string(),
-            )
+            let (cfg, sigma_p, label) = random_shape(&args)?;
+            (weights::random_model(&cfg, 1, &device)?, sigma_p, label)
         }
     };
     let cfg = model.config().clone();
@@ -413,4 +451,56 @@ fn main() -> Result<()> {
         rss_kib("VmHWM:").map_or("?".into(), |k| format!("{:.1}", k as f64 / 1024.0)),
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped_dir() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/default")
+    }
+
+    #[test]
+    fn like_takes_the_cards_shape_and_the_rigid_input_adds_its_parameters() {
+        let dir = shipped_dir();
+        let card: weights::ModelCard =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(weights::CARD_FILE)).unwrap())
+                .unwrap();
+        let like = Args::parse_from(["vips-bench", "--like", dir.to_str().unwrap()]);
+        let (cfg, sigma_p, label) = random_shape(&like).unwrap();
+        assert_eq!(cfg, card.config);
+        assert_eq!(sigma_p, card.meta.sigma_p);
+        assert!(label.contains("shaped like"), "{label}");
+
+        let on = Args::parse_from([
+            "vips-bench",
+            "--like",
+            dir.to_str().unwrap(),
+            "--rigid-input-scale",
+            "0.1",
+        ]);
+        let (cfg_on, _, label_on) = random_shape(&on).unwrap();
+        assert_eq!(cfg_on.rigid_input_scale, 0.1);
+        assert!(label_on.contains("rigid-fit input scale 0.1"), "{label_on}");
+        // The input's projection is real work: more parameters and more FLOPs per step.
+        assert!(cfg_on.parameter_count() > cfg.parameter_count());
+        assert!(cfg_on.flops_per_pose_step(50) > cfg.flops_per_pose_step(50));
+        // And a random model of that shape really is built with it.
+        let model = weights::random_model(&cfg_on, 1, &Device::Cpu).unwrap();
+        assert_eq!(model.config().rigid_input_scale, 0.1);
+    }
+
+    #[test]
+    fn bad_like_and_scale_are_refused_by_name() {
+        let missing = Args::parse_from(["vips-bench", "--like", "/nonexistent/vips-model"]);
+        let err = format!("{:#}", random_shape(&missing).unwrap_err());
+        assert!(err.contains("/nonexistent/vips-model/model.json"), "{err}");
+
+        let nan = Args::parse_from(["vips-bench", "--rigid-input-scale", "NaN"]);
+        let err = random_shape(&nan).unwrap_err().to_string();
+        assert!(err.contains("--rigid-input-scale"), "{err}");
+
+        assert!(Args::try_parse_from(["vips-bench", "--weights", "a", "--like", "b"]).is_err());
+    }
 }
