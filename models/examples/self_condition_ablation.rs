@@ -25,16 +25,14 @@ fn main() -> anyhow::Result<()> {
     let usage = "usage: SELF_CONDITIONING_MODEL_DIR OUT_DIR";
     let src = PathBuf::from(args.next().context(usage)?);
     let out = PathBuf::from(args.next().context(usage)?);
-    let card: ModelCard = serde_json::from_slice(
-        &std::fs::read(src.join("model.json")).with_context(|| src.display().to_string())?,
-    )?;
+    let card: ModelCard = weights::read_card(&src)?;
     ensure!(
         card.config.self_condition,
         "{} is not a self-conditioning model",
         src.display()
     );
     let mut tensors: HashMap<String, Tensor> =
-        candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu)?;
+        candle_core::safetensors::load(src.join(weights::WEIGHTS_FILE), &Device::Cpu)?;
     let take = |t: &mut HashMap<String, Tensor>, name: &str| {
         t.remove(name).with_context(|| format!("no tensor {name}"))
     };

@@ -586,6 +586,7 @@ fn weights_round_trip_through_dir_and_bytes() {
     assert_eq!(loaded.card.meta, meta);
     assert_eq!(loaded.card.config, cfg);
     assert_eq!(loaded.model.ops(), Ops::Fused);
+    assert_eq!(weights::read_card(dir.path()).unwrap(), loaded.card);
     let bytes = std::fs::read(dir.path().join(weights::WEIGHTS_FILE)).unwrap();
     let from_bytes = weights::load_bytes(&bytes, None, &Device::Cpu).unwrap();
     assert_eq!(from_bytes.card.meta.sigma_p, 0.042);
@@ -649,6 +650,23 @@ fn weights_round_trip_through_dir_and_bytes() {
     assert_eq!(loaded.card.meta.ddim_eta, 0.0);
     assert_eq!(loaded.card.meta.ddim_plan_shift, 1.0);
     assert!(weights::load_bytes(b"not safetensors", None, &Device::Cpu).is_err());
+
+    // A card file that does not parse, or does not validate, is refused naming the file or
+    // the field, by read_card and load_dir alike.
+    let card_path = dir.path().join(weights::CARD_FILE);
+    std::fs::write(&card_path, b"{\"config\": 3}").unwrap();
+    for e in [
+        weights::read_card(dir.path()).unwrap_err(),
+        weights::load_dir(dir.path(), &Device::Cpu).unwrap_err(),
+    ] {
+        assert!(e.to_string().contains(&*card_path.to_string_lossy()), "{e}");
+    }
+    card.meta.ddim_eta = -0.5;
+    std::fs::write(&card_path, serde_json::to_vec(&card).unwrap()).unwrap();
+    let e = weights::read_card(dir.path()).unwrap_err();
+    assert!(e.to_string().contains("meta.ddim_eta"), "{e}");
+    let e = weights::read_card(&dir.path().join("missing")).unwrap_err();
+    assert!(e.to_string().contains("missing"), "{e}");
 }
 
 #[test]

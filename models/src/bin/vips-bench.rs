@@ -170,11 +170,7 @@ fn bench_rig(model: &Denoiser, joints: usize) -> Result<Arc<PreparedRig>> {
 fn random_shape(args: &Args) -> Result<(DenoiserConfig, f32, String)> {
     let (mut cfg, sigma_p, mut label) = match &args.like {
         Some(dir) => {
-            let path = dir.join(weights::CARD_FILE);
-            let text =
-                std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
-            let card: weights::ModelCard =
-                serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+            let card = weights::read_card(dir)?;
             (
                 card.config,
                 card.meta.sigma_p,
@@ -464,9 +460,7 @@ mod tests {
     #[test]
     fn like_takes_the_cards_shape_and_the_rigid_input_adds_its_parameters() {
         let dir = shipped_dir();
-        let card: weights::ModelCard =
-            serde_json::from_str(&std::fs::read_to_string(dir.join(weights::CARD_FILE)).unwrap())
-                .unwrap();
+        let card = weights::read_card(&dir).unwrap();
         let like = Args::parse_from(["vips-bench", "--like", dir.to_str().unwrap()]);
         let (cfg, sigma_p, label) = random_shape(&like).unwrap();
         assert_eq!(cfg, card.config);

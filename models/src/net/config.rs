@@ -237,7 +237,8 @@ impl DenoiserConfig {
 
     /// Matrix-product FLOPs (2·m·n·k per product, multiply and add counted separately) of one
     /// denoising step of one pose of `joints` nodes, as the forward executes them: input and
-    /// time embeddings, per layer the fused QKV, the block-diagonal relation projections, the
+    /// time embeddings (with the bone, rigid-fit and self-conditioning inputs the config
+    /// turns on), per layer the fused QKV, the block-diagonal relation projections, the
     /// attention products (including the relation-bias contractions), output projection and
     /// FFN, then the head. The per-rig cache (e_P, e_F) is not per step and is excluded, as
     /// are element-wise ops (norms, softmax, activations, adds).
@@ -261,7 +262,13 @@ impl DenoiserConfig {
         } else {
             0
         };
-        let token = 2 * 3 * d + sc + fit + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
+        let bone = if self.bone_input_scale > 0.0 {
+            2 * super::denoiser::BONE_INPUTS as u64 * d
+        } else {
+            0
+        };
+        let token =
+            2 * 3 * d + bone + sc + fit + self.layers as u64 * layer + 2 * d * d + 2 * d * 3;
         let rigid = if self.rigid_motion_scale > 0.0 {
             super::rigid::RigidHead::flops_per_pose(self.d_model)
         } else {
@@ -440,5 +447,49 @@ impl ModelMeta {
             .zip(self.feature_mean.iter().zip(&self.feature_std))
             .map(|(v, (m, s))| (v - m) / s)
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::denoiser::{BONE_INPUTS, RIGID_INPUTS};
+
+    /// Each per-step input the config turns on adds its own d-wide product per node, and
+    /// nothing else: the FLOP count follows the forward, not a fixed size.
+    #[test]
+    fn each_per_step_input_adds_its_product_to_the_flop_count() {
+        let base = DenoiserConfig {
+            layers: 3,
+            ffn: 256,
+            ..DenoiserConfig::default()
+        };
+        let (d, j) = (base.d_model as u64, 50u64);
+        let flops = |cfg: &DenoiserConfig| cfg.flops_per_pose_step(j as usize);
+        let bone = DenoiserConfig {
+            bone_input_scale: 1.0,
+            ..base.clone()
+        };
+        assert_eq!(flops(&bone) - flops(&base), j * 2 * BONE_INPUTS as u64 * d);
+        let fit = DenoiserConfig {
+            rigid_input_scale: 0.1,
+            ..base.clone()
+        };
+        assert_eq!(flops(&fit) - flops(&base), j * 2 * RIGID_INPUTS as u64 * d);
+        let sc = DenoiserConfig {
+            self_condition: true,
+            ..base.clone()
+        };
+        assert_eq!(flops(&sc) - flops(&base), j * 2 * 3 * d);
+        // More nodes, more work; a bigger FFN, more work.
+        assert!(base.flops_per_pose_step(51) > flops(&base));
+        let wide = DenoiserConfig {
+            ffn: 512,
+            ..base.clone()
+        };
+        assert_eq!(
+            flops(&wide) - flops(&base),
+            j * base.layers as u64 * 2 * 2 * d * 256
+        );
     }
 }

@@ -101,6 +101,14 @@ pub enum NetError {
     /// A JSON document did not parse.
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
+    /// A model directory's card file did not parse.
+    #[error("{path}: {source}")]
+    Card {
+        /// The card file.
+        path: std::path::PathBuf,
+        /// The parse error.
+        source: serde_json::Error,
+    },
     /// The noise schedule could not be built.
     #[error(transparent)]
     Schedule(#[from] ScheduleError),

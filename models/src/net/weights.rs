@@ -111,13 +111,43 @@ pub fn to_bytes(tensors: &HashMap<String, Tensor>, card: &ModelCard) -> Result<V
 
 /// Loads `dir/model.safetensors` with the card from `dir/model.json`.
 pub fn load_dir(dir: &Path, device: &Device) -> Result<LoadedModel, NetError> {
-    let read = |name: &str| {
-        let path = dir.join(name);
-        std::fs::read(&path).map_err(|source| NetError::Io { path, source })
+    let card = read_card(dir)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let io = |source| NetError::Io {
+        path: path.clone(),
+        source,
     };
-    let weights = read(WEIGHTS_FILE)?;
-    let card = read(CARD_FILE)?;
-    load_bytes(&weights, Some(&card), device)
+    // Refuse an oversized file before reading it into memory.
+    let len = std::fs::metadata(&path).map_err(io)?.len();
+    check_size(usize::try_from(len).unwrap_or(usize::MAX))?;
+    let weights = std::fs::read(&path).map_err(io)?;
+    load_with_card(&weights, card, device)
+}
+
+/// Refuses a weights file over [`MAX_WEIGHTS_BYTES`].
+fn check_size(len: usize) -> Result<(), NetError> {
+    if len > MAX_WEIGHTS_BYTES {
+        return Err(NetError::Weights(format!(
+            "{len} bytes exceed the limit of {MAX_WEIGHTS_BYTES}"
+        )));
+    }
+    Ok(())
+}
+
+/// Reads and checks `dir/model.json` alone, without the tensors: the architecture, σ_P and
+/// provenance, for tools that need only a model's shape (`vips-bench --like`). Errors name
+/// the file.
+pub fn read_card(dir: &Path) -> Result<ModelCard, NetError> {
+    let path = dir.join(CARD_FILE);
+    let bytes = std::fs::read(&path).map_err(|source| NetError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let card: ModelCard =
+        serde_json::from_slice(&bytes).map_err(|source| NetError::Card { path, source })?;
+    card.config.validate()?;
+    card.meta.validate(&card.config)?;
+    Ok(card)
 }
 
 /// Loads a model from in-memory safetensors bytes. `card_json` overrides the card embedded
@@ -127,16 +157,22 @@ pub fn load_bytes(
     card_json: Option<&[u8]>,
     device: &Device,
 ) -> Result<LoadedModel, NetError> {
-    if weights.len() > MAX_WEIGHTS_BYTES {
-        return Err(NetError::Weights(format!(
-            "{} bytes exceed the limit of {MAX_WEIGHTS_BYTES}",
-            weights.len()
-        )));
-    }
+    check_size(weights.len())?;
     let card: ModelCard = match card_json {
         Some(json) => serde_json::from_slice(json)?,
         None => embedded_card(weights)?,
     };
+    load_with_card(weights, card, device)
+}
+
+/// Loads safetensors bytes under an already parsed card, after checking the card and that
+/// the tensors are the f32 values its config needs.
+fn load_with_card(
+    weights: &[u8],
+    card: ModelCard,
+    device: &Device,
+) -> Result<LoadedModel, NetError> {
+    check_size(weights.len())?;
     card.config.validate()?;
     card.meta.validate(&card.config)?;
     let tensors = candle_core::safetensors::load_buffer(weights, device)?;
