@@ -111,7 +111,8 @@ pub fn to_bytes(tensors: &HashMap<String, Tensor>, card: &ModelCard) -> Result<V
 
 /// Loads `dir/model.safetensors` with the card from `dir/model.json`.
 pub fn load_dir(dir: &Path, device: &Device) -> Result<LoadedModel, NetError> {
-    let card = read_card(dir)?;
+    // Unchecked here: `load_with_card` checks the card once, for every way in.
+    let card = parse_card_file(dir)?;
     let path = dir.join(WEIGHTS_FILE);
     let io = |source| NetError::Io {
         path: path.clone(),
@@ -138,16 +139,20 @@ fn check_size(len: usize) -> Result<(), NetError> {
 /// provenance, for tools that need only a model's shape (`vips-bench --like`). Errors name
 /// the file.
 pub fn read_card(dir: &Path) -> Result<ModelCard, NetError> {
+    let card = parse_card_file(dir)?;
+    card.config.validate()?;
+    card.meta.validate(&card.config)?;
+    Ok(card)
+}
+
+/// Reads and parses `dir/model.json`, naming the file in every error; checks nothing else.
+fn parse_card_file(dir: &Path) -> Result<ModelCard, NetError> {
     let path = dir.join(CARD_FILE);
     let bytes = std::fs::read(&path).map_err(|source| NetError::Io {
         path: path.clone(),
         source,
     })?;
-    let card: ModelCard =
-        serde_json::from_slice(&bytes).map_err(|source| NetError::Card { path, source })?;
-    card.config.validate()?;
-    card.meta.validate(&card.config)?;
-    Ok(card)
+    serde_json::from_slice(&bytes).map_err(|source| NetError::Card { path, source })
 }
 
 /// Loads a model from in-memory safetensors bytes. `card_json` overrides the card embedded
@@ -157,7 +162,6 @@ pub fn load_bytes(
     card_json: Option<&[u8]>,
     device: &Device,
 ) -> Result<LoadedModel, NetError> {
-    check_size(weights.len())?;
     let card: ModelCard = match card_json {
         Some(json) => serde_json::from_slice(json)?,
         None => embedded_card(weights)?,
