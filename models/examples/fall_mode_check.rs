@@ -23,7 +23,6 @@
 //! `--rig` names others (any split).
 mod common;
 
-use anyhow::Context;
 use glam::Vec3;
 use models::data::augment::{Sample, fall_pose, usual_fall_sign};
 use models::data::rigid::{TURN_THRESHOLD, turn_angle};
@@ -40,15 +39,10 @@ const MAX_FRAMES: usize = 64;
 const AUGMENTED_FALL: f32 = 0.425 * std::f32::consts::PI;
 
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let dir = args
-        .first()
-        .context("usage: fall_mode_check MODEL_DIR [--rig SUBSTRING] [--augmented]")?;
-    let augmented = args.iter().any(|a| a == "--augmented");
-    let filter = args
-        .iter()
-        .position(|a| a == "--rig")
-        .and_then(|i| args.get(i + 1));
+    let args = common::ExampleArgs::from_env();
+    let dir = args.first("usage: fall_mode_check MODEL_DIR [--rig SUBSTRING] [--augmented]")?;
+    let augmented = args.has("--augmented");
+    let filter = args.value("--rig");
     let (ds, loaded) = common::dataset_and_model(dir.as_ref())?;
     let sp = loaded.card.meta.sigma_p;
     let schedule = loaded.model.schedule().clone();
@@ -58,7 +52,7 @@ fn main() -> anyhow::Result<()> {
     for (ri, r) in ds.rigs.iter().enumerate() {
         let name = r.path.rsplit('/').next().unwrap_or(&r.path);
         let chosen = match filter {
-            Some(f) => name.contains(f.as_str()),
+            Some(f) => name.contains(f),
             None => r.split == Split::Dev,
         };
         if !chosen {

@@ -42,26 +42,16 @@ use rand_distr::{Distribution, StandardNormal};
 /// Samples per rig, as `vips-eval --count 200`.
 const COUNT: usize = 200;
 
-/// The value after `flag`, parsed, or `default`.
-fn arg<T: std::str::FromStr>(args: &[String], flag: &str, default: T) -> anyhow::Result<T> {
-    match args.iter().position(|a| a == flag) {
-        None => Ok(default),
-        Some(i) => args
-            .get(i + 1)
-            .and_then(|v| v.parse().ok())
-            .with_context(|| format!("{flag} needs a value")),
-    }
-}
-
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let dir = args
-        .first()
-        .context("usage: fall_refine_check MODEL_DIR [--share P | --oracle | --plausibility] [--levels 51,63,79]")?;
-    let oracle = args.iter().any(|a| a == "--oracle");
-    let plausibility = args.iter().any(|a| a == "--plausibility");
-    let share: f32 = arg(&args, "--share", 0.1)?;
-    let levels: Vec<usize> = arg(&args, "--levels", "51,63,79".to_string())?
+    let args = common::ExampleArgs::from_env();
+    let dir = args.first(
+        "usage: fall_refine_check MODEL_DIR [--share P | --oracle | --plausibility] [--levels 51,63,79]",
+    )?;
+    let oracle = args.has("--oracle");
+    let plausibility = args.has("--plausibility");
+    let share: f32 = args.parsed("--share", 0.1)?;
+    let levels: Vec<usize> = args
+        .parsed("--levels", "51,63,79".to_string())?
         .split(',')
         .map(|s| {
             s.trim()

@@ -111,26 +111,14 @@ fn file_name(r: &RigRecord) -> &str {
 }
 
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let flag = |f: &str| args.iter().any(|a| a == f);
-    let rig_filter = args
-        .iter()
-        .position(|a| a == "--rig")
-        .and_then(|i| args.get(i + 1))
-        .cloned();
-    let model_dir = args
-        .iter()
-        .enumerate()
-        .find(|(i, a)| !a.starts_with("--") && (*i == 0 || args[i - 1] != "--rig"))
-        .map(|(_, a)| a);
+    let args = common::ExampleArgs::from_env();
+    let flag = |f: &str| args.has(f);
+    let rig_filter = args.value("--rig");
+    let model_dir = args.positional(&["--rig", "--clip"]);
     if flag("--deaths") || flag("--library") {
         let ds = common::dataset()?;
         if flag("--deaths") {
-            let clip = args
-                .iter()
-                .position(|a| a == "--clip")
-                .and_then(|i| args.get(i + 1))
-                .map_or("death", String::as_str);
+            let clip = args.value("--clip").unwrap_or("death");
             clip_turns(&ds.rigs, &clip.to_lowercase());
         } else {
             library(&ds.rigs)?;
@@ -144,8 +132,8 @@ fn main() -> anyhow::Result<()> {
         }
         None => (common::dataset()?, None),
     };
-    let chosen = ds.rigs.iter().filter(|r| match &rig_filter {
-        Some(f) => file_name(r).contains(f.as_str()),
+    let chosen = ds.rigs.iter().filter(|r| match rig_filter {
+        Some(f) => file_name(r).contains(f),
         None => r.split == Split::Dev,
     });
     for (ri, r) in chosen.enumerate() {

@@ -84,3 +84,79 @@ fn a_checkpoint_of_another_architecture_is_still_refused() {
     let err = Trainer::new(&ds, off, run.path()).err().expect("refused");
     assert!(err.to_string().contains("architecture"), "{err}");
 }
+
+/// The tiny bone-input configuration with one extra power-law average, k 3.
+fn with_extra_average(ds: &Dataset) -> TrainConfig {
+    let mut cfg = bone_input_config(ds);
+    cfg.extra_ema = vec![3.0];
+    cfg
+}
+
+/// The tensors of the model folder `dir`, by name, as flat values.
+fn model_values(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let t = candle_core::safetensors::load(
+        dir.join(models::net::weights::WEIGHTS_FILE),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    t.into_iter()
+        .map(|(n, v)| (n, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+/// Trains `cfg` for 4 steps in `dir` (resuming there if a checkpoint exists, after `first`
+/// steps of a previous trainer) and exports the EMA and the extra averages to `dir/model*`.
+fn export_after_four(ds: &Dataset, dir: &std::path::Path, first: usize) -> Vec<std::path::PathBuf> {
+    if first > 0 {
+        train_and_checkpoint(ds, with_extra_average(ds), dir, first);
+    }
+    let mut t = Trainer::new(ds, with_extra_average(ds), dir).unwrap();
+    for _ in first..4 {
+        t.train_step().unwrap();
+    }
+    let model = dir.join("model");
+    t.export(&model, "test", 1.0, 1.0).unwrap();
+    t.export_extra_averages(&model, "test", 1.0, 1.0).unwrap()
+}
+
+#[test]
+fn an_extra_weight_average_is_exported_beside_the_ema_and_survives_a_resume() {
+    let data = tempfile::tempdir().unwrap();
+    let ds = procedural_dataset(data.path());
+    let straight = tempfile::tempdir().unwrap();
+    let written = export_after_four(&ds, straight.path(), 0);
+    assert_eq!(written, vec![straight.path().join("model-ema-k3")]);
+    let ema = model_values(&straight.path().join("model"));
+    let extra = model_values(&written[0]);
+    assert_eq!(
+        ema.keys().collect::<Vec<_>>(),
+        extra.keys().collect::<Vec<_>>()
+    );
+    assert!(
+        ema.iter().any(|(n, v)| extra[n] != *v),
+        "a longer average differs from the EMA after 4 steps"
+    );
+    let card = models::net::weights::read_card(&written[0]).unwrap();
+    assert!(card.meta.notes.contains("ema-k3"), "{}", card.meta.notes);
+
+    let stopped = tempfile::tempdir().unwrap();
+    let resumed = export_after_four(&ds, stopped.path(), 2);
+    assert_eq!(
+        model_values(&resumed[0]),
+        extra,
+        "the average is checkpointed and restored"
+    );
+}
+
+#[test]
+fn bad_extra_averages_are_refused_by_field() {
+    let data = tempfile::tempdir().unwrap();
+    let ds = procedural_dataset(data.path());
+    for bad in [vec![0.0], vec![f64::NAN], vec![3.0, 3.0], vec![1.0; 9]] {
+        let mut cfg = bone_input_config(&ds);
+        cfg.extra_ema = bad.clone();
+        let run = tempfile::tempdir().unwrap();
+        let err = Trainer::new(&ds, cfg, run.path()).err().expect("refused");
+        assert!(err.to_string().contains("extra_ema"), "{bad:?}: {err}");
+    }
+}

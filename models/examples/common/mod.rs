@@ -210,3 +210,59 @@ impl Tally {
         ))
     }
 }
+
+/// The command line of a diagnostic: its words after the program name, with the small
+/// lookups every example needs (a switch, a flag's value, the first positional word).
+// Each example compiles its own copy of this module, and not every example reads flags.
+#[allow(dead_code)]
+pub struct ExampleArgs(Vec<String>);
+
+#[allow(dead_code)]
+impl ExampleArgs {
+    /// The process's own arguments.
+    pub fn from_env() -> Self {
+        Self(std::env::args().skip(1).collect())
+    }
+
+    /// Whether the switch `flag` is present.
+    pub fn has(&self, flag: &str) -> bool {
+        self.0.iter().any(|a| a == flag)
+    }
+
+    /// The word after `flag`, if the flag is present and has one.
+    pub fn value(&self, flag: &str) -> Option<&str> {
+        let i = self.0.iter().position(|a| a == flag)?;
+        self.0.get(i + 1).map(String::as_str)
+    }
+
+    /// The word after `flag` parsed as a `T`, or `default` without the flag; an error names
+    /// the flag when its value is missing or does not parse.
+    pub fn parsed<T: std::str::FromStr>(&self, flag: &str, default: T) -> anyhow::Result<T> {
+        if !self.has(flag) {
+            return Ok(default);
+        }
+        self.value(flag)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| anyhow::anyhow!("{flag} needs a value"))
+    }
+
+    /// The first word, which every model diagnostic takes as its model directory; `usage`
+    /// is the error without it.
+    pub fn first(&self, usage: &str) -> anyhow::Result<&str> {
+        self.0
+            .first()
+            .map(String::as_str)
+            .ok_or_else(|| anyhow::anyhow!("{usage}"))
+    }
+
+    /// The first word that is neither a flag nor the value of one of `valued` flags.
+    pub fn positional(&self, valued: &[&str]) -> Option<&str> {
+        self.0
+            .iter()
+            .enumerate()
+            .find(|(i, a)| {
+                !a.starts_with("--") && (*i == 0 || !valued.contains(&self.0[i - 1].as_str()))
+            })
+            .map(|(_, a)| a.as_str())
+    }
+}

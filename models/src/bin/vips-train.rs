@@ -209,6 +209,11 @@ struct Args {
     /// `vips-eval --sampler ddim --plan-shift S`).
     #[arg(long, default_value_t = 1.0)]
     ddim_plan_shift: f32,
+    /// Extra power-law weight averages to keep beside the EMA, by warm-up constant k
+    /// (comma-separated, at most 8): each lags the weights by about step/(k+1) steps (the
+    /// EMA is k 9, capped at its decay) and is written to `OUT/model-ema-kK` at the end.
+    #[arg(long, value_delimiter = ',')]
+    extra_ema: Vec<f64>,
 }
 
 /// One `--creatures` entry: a [`Creature::name`].
@@ -338,6 +343,7 @@ fn main() -> anyhow::Result<()> {
         name_features: args.names,
         name_dropout: args.name_dropout,
         branch_dropout: args.branch_dropout,
+        extra_ema: args.extra_ema.clone(),
         ..TrainConfig::default()
     };
     cfg.model.feature_dim = models::features::model_feature_dim(args.names);
@@ -415,5 +421,13 @@ fn main() -> anyhow::Result<()> {
         args.ddim_plan_shift,
     )?;
     eprintln!("wrote {}", args.out.join("model").display());
+    for dir in trainer.export_extra_averages(
+        &args.out.join("model"),
+        &notes,
+        args.ddim_eta,
+        args.ddim_plan_shift,
+    )? {
+        eprintln!("wrote {}", dir.display());
+    }
     Ok(())
 }

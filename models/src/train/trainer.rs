@@ -48,6 +48,14 @@ pub enum TrainError {
     /// The dataset has nothing to train on.
     #[error("dataset: {0}")]
     Data(String),
+    /// A field of the [`TrainConfig`] is out of range.
+    #[error("config {field}: {reason}")]
+    Config {
+        /// The field.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
 
 /// Everything that defines a training run.
@@ -120,6 +128,13 @@ pub struct TrainConfig {
     /// layer ([`crate::net::BranchDropout`]). Older checkpoints load as 0 (off).
     #[serde(default)]
     pub branch_dropout: f32,
+    /// Warm-up constants `k` of extra weight averages kept beside the EMA: uncapped
+    /// power-law averages ([`Ema::with_warmup`] with decay 1), each written by
+    /// [`Trainer::export_extra_averages`] to its own model folder. They let one run compare
+    /// averaging windows on the same trajectory. At most [`MAX_EXTRA_EMAS`]; older
+    /// checkpoints load with none.
+    #[serde(default)]
+    pub extra_ema: Vec<f64>,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -155,6 +170,7 @@ impl Default for TrainConfig {
             name_features: false,
             name_dropout: 0.0,
             branch_dropout: 0.0,
+            extra_ema: Vec::new(),
             augment: AugmentOptions::default(),
         }
     }
@@ -367,6 +383,8 @@ pub struct Trainer {
     model: Denoiser,
     opt: AdamW,
     ema: Ema,
+    /// The [`TrainConfig::extra_ema`] averages, in its order.
+    extra_emas: Vec<Ema>,
     /// Training rigs grouped by family (indices into `rigs`).
     families: Vec<Vec<usize>>,
     rigs: Vec<RigRecord>,
@@ -432,6 +450,12 @@ impl Trainer {
         let vars = named_vars(&varmap);
         let opt = AdamW::new(vars.clone(), cfg.optim.clone())?;
         let ema = Ema::new(&vars, cfg.ema_decay)?;
+        check_extra_ema(&cfg.extra_ema)?;
+        let extra_emas = cfg
+            .extra_ema
+            .iter()
+            .map(|&k| Ema::with_warmup(&vars, 1.0, k))
+            .collect::<candle_core::Result<_>>()?;
         let mut t = Trainer {
             cfg,
             meta,
@@ -440,6 +464,7 @@ impl Trainer {
             model,
             opt,
             ema,
+            extra_emas,
             families,
             rigs,
             rig_falls,
@@ -674,6 +699,9 @@ impl Trainer {
         let grads = loss.backward()?;
         let stats = self.opt.step(&grads)?;
         self.ema.update(step)?;
+        for e in self.extra_emas.iter_mut() {
+            e.update(step)?;
+        }
         Ok((loss.to_scalar::<f32>()?, stats.grad_norm, stats.lr))
     }
 
@@ -768,6 +796,10 @@ impl Trainer {
             .save(tmp.join("weights.safetensors"))
             .map_err(|e| err(&tmp, &e))?;
         candle_core::safetensors::save(&self.ema.tensors(), tmp.join("ema.safetensors"))?;
+        for e in &self.extra_emas {
+            let file = format!("{}.safetensors", extra_ema_label(e.warmup));
+            candle_core::safetensors::save(&e.tensors(), tmp.join(file))?;
+        }
         candle_core::safetensors::save(&self.opt.state(), tmp.join("optim.safetensors"))?;
         let state = CheckpointState {
             step: self.opt.step,
@@ -801,6 +833,19 @@ impl Trainer {
         let ema: HashMap<String, Tensor> =
             candle_core::safetensors::load(dir.join("ema.safetensors"), &self.device)?;
         self.ema.restore(&ema);
+        for e in self.extra_emas.iter_mut() {
+            let file = dir.join(format!("{}.safetensors", extra_ema_label(e.warmup)));
+            // An average the checkpoint lacks (added on resume) starts from today's weights.
+            if file.exists() {
+                e.restore(&candle_core::safetensors::load(file, &self.device)?);
+            } else {
+                eprintln!(
+                    "{} is not in the checkpoint: it starts at step {}",
+                    file.display(),
+                    state.step
+                );
+            }
+        }
         let opt: HashMap<String, Tensor> =
             candle_core::safetensors::load(dir.join("optim.safetensors"), &self.device)?;
         self.opt.restore(&opt, state.step)?;
@@ -826,12 +871,45 @@ impl Trainer {
         ddim_eta: f32,
         ddim_plan_shift: f32,
     ) -> Result<(), TrainError> {
+        self.write_model(&self.ema.tensors(), out, notes, ddim_eta, ddim_plan_shift)
+    }
+
+    /// Writes each [`TrainConfig::extra_ema`] average, like [`Trainer::export`], to
+    /// `model_dir` with `-` and its label appended (`runs/x/model-ema-k3`); returns the folders.
+    pub fn export_extra_averages(
+        &self,
+        model_dir: &Path,
+        notes: &str,
+        ddim_eta: f32,
+        ddim_plan_shift: f32,
+    ) -> Result<Vec<PathBuf>, TrainError> {
+        let mut written = Vec::new();
+        for e in &self.extra_emas {
+            let label = extra_ema_label(e.warmup);
+            let mut name = model_dir.as_os_str().to_owned();
+            name.push(format!("-{label}"));
+            let out = PathBuf::from(name);
+            let notes = format!("{notes}; weights: the {label} power-law average, not the EMA");
+            self.write_model(&e.tensors(), &out, &notes, ddim_eta, ddim_plan_shift)?;
+            written.push(out);
+        }
+        Ok(written)
+    }
+
+    fn write_model(
+        &self,
+        tensors: &HashMap<String, Tensor>,
+        out: &Path,
+        notes: &str,
+        ddim_eta: f32,
+        ddim_plan_shift: f32,
+    ) -> Result<(), TrainError> {
         let mut meta = self.meta.clone();
         meta.train_steps = self.opt.step;
         meta.notes = notes.to_string();
         meta.ddim_eta = ddim_eta;
         meta.ddim_plan_shift = ddim_plan_shift;
-        weights::save_tensors(&self.ema.tensors(), &self.cfg.model, &meta, out)?;
+        weights::save_tensors(tensors, &self.cfg.model, &meta, out)?;
         Ok(())
     }
 
@@ -839,6 +917,43 @@ impl Trainer {
     pub fn vars(&self) -> Vec<(String, Var)> {
         named_vars(&self.varmap)
     }
+}
+
+/// The most extra weight averages one run keeps ([`TrainConfig::extra_ema`]); each costs a
+/// copy of the weights and an update per step.
+pub const MAX_EXTRA_EMAS: usize = 8;
+
+/// Refuses extra averages that are too many, repeated, or whose warm-up constant is not a
+/// finite number in (0, 10⁴].
+fn check_extra_ema(ks: &[f64]) -> Result<(), TrainError> {
+    let bad = |reason: String| TrainError::Config {
+        field: "extra_ema",
+        reason,
+    };
+    if ks.len() > MAX_EXTRA_EMAS {
+        return Err(bad(format!(
+            "{} averages, at most {MAX_EXTRA_EMAS}",
+            ks.len()
+        )));
+    }
+    for (i, &k) in ks.iter().enumerate() {
+        if !(k.is_finite() && k > 0.0 && k <= 1e4) {
+            return Err(bad(format!("{k} is not a warm-up constant in (0, 10000]")));
+        }
+        if ks[..i]
+            .iter()
+            .any(|&o| extra_ema_label(o) == extra_ema_label(k))
+        {
+            return Err(bad(format!("{k} is given twice")));
+        }
+    }
+    Ok(())
+}
+
+/// The name of the extra average with warm-up constant `k` (`ema-k3`, `ema-k2.5`), used for
+/// its checkpoint file and its model folder.
+pub fn extra_ema_label(k: f64) -> String {
+    format!("ema-k{k}")
 }
 
 /// Each rig's fall probability: `opts.fall` for every rig, or, with `opts.fall_floor` set,
