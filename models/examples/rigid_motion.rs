@@ -112,12 +112,11 @@ fn file_name(r: &RigRecord) -> &str {
 
 fn main() -> anyhow::Result<()> {
     let args = common::ExampleArgs::from_env();
-    let flag = |f: &str| args.has(f);
     let rig_filter = args.value("--rig");
     let model_dir = args.positional(&["--rig", "--clip"]);
-    if flag("--deaths") || flag("--library") {
+    if args.has("--deaths") || args.has("--library") {
         let ds = common::dataset()?;
-        if flag("--deaths") {
+        if args.has("--deaths") {
             let clip = args.value("--clip").unwrap_or("death");
             clip_turns(&ds.rigs, &clip.to_lowercase());
         } else {
@@ -160,7 +159,7 @@ fn main() -> anyhow::Result<()> {
         );
         if let Some(loaded) = &loaded {
             let unmeshed;
-            let r = if flag("--no-mesh") {
+            let r = if args.has("--no-mesh") {
                 unmeshed = RigRecord {
                     mesh: None,
                     ..r.clone()

@@ -25,7 +25,8 @@ impl Ema {
 
     /// Starts the average at the variables' current values, with warm-up constant `warmup`.
     /// A `decay` of 1 leaves the warm-up alone in charge: a power-law average whose window
-    /// grows with the run (it lags the weights by about `step / (warmup + 1)` steps), as EDM2's post-hoc EMA uses.
+    /// grows with the run (it lags the weights by about `step / (warmup + 1)` steps), the
+    /// kind EDM2's post-hoc EMA uses.
     pub fn with_warmup(vars: &[(String, Var)], decay: f64, warmup: f64) -> Result<Ema> {
         let shadow = vars
             .iter()

@@ -403,6 +403,8 @@ impl Trainer {
     /// A fine-tune on other data (a different σ_P: more rigs, Draco meshes decoded) resumes
     /// at the σ_P its weights were trained at: see [`keep_trained_scale`].
     pub fn new(ds: &Dataset, mut cfg: TrainConfig, dir: &Path) -> Result<Trainer, TrainError> {
+        // Refused before any data is copied or a model built.
+        check_extra_ema(&cfg.extra_ema)?;
         let device = Device::Cpu;
         let saved = read_checkpoint_state(&dir.join("checkpoint"))?;
         if let Some(state) = &saved {
@@ -450,7 +452,6 @@ impl Trainer {
         let vars = named_vars(&varmap);
         let opt = AdamW::new(vars.clone(), cfg.optim.clone())?;
         let ema = Ema::new(&vars, cfg.ema_decay)?;
-        check_extra_ema(&cfg.extra_ema)?;
         let extra_emas = cfg
             .extra_ema
             .iter()
@@ -797,8 +798,7 @@ impl Trainer {
             .map_err(|e| err(&tmp, &e))?;
         candle_core::safetensors::save(&self.ema.tensors(), tmp.join("ema.safetensors"))?;
         for e in &self.extra_emas {
-            let file = format!("{}.safetensors", extra_ema_label(e.warmup));
-            candle_core::safetensors::save(&e.tensors(), tmp.join(file))?;
+            candle_core::safetensors::save(&e.tensors(), tmp.join(extra_ema_file(e.warmup)))?;
         }
         candle_core::safetensors::save(&self.opt.state(), tmp.join("optim.safetensors"))?;
         let state = CheckpointState {
@@ -834,7 +834,7 @@ impl Trainer {
             candle_core::safetensors::load(dir.join("ema.safetensors"), &self.device)?;
         self.ema.restore(&ema);
         for e in self.extra_emas.iter_mut() {
-            let file = dir.join(format!("{}.safetensors", extra_ema_label(e.warmup)));
+            let file = dir.join(extra_ema_file(e.warmup));
             // An average the checkpoint lacks (added on resume) starts from today's weights.
             if file.exists() {
                 e.restore(&candle_core::safetensors::load(file, &self.device)?);
@@ -954,6 +954,11 @@ fn check_extra_ema(ks: &[f64]) -> Result<(), TrainError> {
 /// its checkpoint file and its model folder.
 pub fn extra_ema_label(k: f64) -> String {
     format!("ema-k{k}")
+}
+
+/// The checkpoint file of the extra average with warm-up constant `k`.
+fn extra_ema_file(k: f64) -> String {
+    format!("{}.safetensors", extra_ema_label(k))
 }
 
 /// Each rig's fall probability: `opts.fall` for every rig, or, with `opts.fall_floor` set,
