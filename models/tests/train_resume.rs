@@ -160,3 +160,30 @@ fn bad_extra_averages_are_refused_by_field() {
         assert!(err.to_string().contains("extra_ema"), "{bad:?}: {err}");
     }
 }
+
+#[test]
+fn a_bad_clip_length_power_is_refused_by_field_and_a_good_one_trains() {
+    let data = tempfile::tempdir().unwrap();
+    let ds = procedural_dataset(data.path());
+    for bad in [f32::NAN, f32::INFINITY, 3.5, -4.0] {
+        let mut cfg = bone_input_config(&ds);
+        cfg.clip_length_power = bad;
+        let run = tempfile::tempdir().unwrap();
+        let err = Trainer::new(&ds, cfg, run.path()).err().expect("refused");
+        assert!(
+            err.to_string().contains("clip_length_power"),
+            "{bad}: {err}"
+        );
+    }
+    // Both new draws reach the training step (the frame-uniform one and a negative power),
+    // here with every symmetric row mirrored as well.
+    for good in [1.0, -1.0] {
+        let mut cfg = bone_input_config(&ds);
+        cfg.clip_length_power = good;
+        cfg.augment.mirror = 1.0;
+        let run = tempfile::tempdir().unwrap();
+        let mut t = Trainer::new(&ds, cfg, run.path()).unwrap();
+        let (loss, _, _) = t.train_step().unwrap();
+        assert!(loss.is_finite() && loss > 0.0, "power {good}: loss {loss}");
+    }
+}

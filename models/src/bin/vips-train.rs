@@ -112,6 +112,11 @@ struct Args {
     /// features)
     #[arg(long, default_value_t = 0.0)]
     graft: f32,
+    /// Probability per row of mirroring the frame of a left–right symmetric rig through its
+    /// mid-plane x = 0, each node taking its partner's reflected pose (frames that turn the
+    /// whole body are kept as they are, so falls keep their side)
+    #[arg(long, default_value_t = 0.0)]
+    mirror: f32,
     /// The largest random yaw about +Y, in degrees: each row turns by a uniform angle in
     /// [−D, D]. 180 turns every row to any heading; 0 keeps the assets' own facing (glTF
     /// assets face +Z).
@@ -173,6 +178,20 @@ struct Args {
     /// before the residual add (inverted dropout; 0 turns it off).
     #[arg(long, default_value_t = 0.0)]
     branch_dropout: f32,
+    /// Draw each row's clip with probability proportional to its length to the power A, then
+    /// one of its frames: 0 draws clips uniformly, 1 weighs every frame equally (the weighting
+    /// `vips-eval` gives a rig's ground truth), below 0 the short clips weigh more (|A| ≤ 3)
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "A",
+        allow_negative_numbers = true
+    )]
+    clip_length_power: f32,
+    /// Frames per second at which the training clips are sampled (the dataset cache is keyed
+    /// by it; `vips-eval` scores against 10 fps whatever the model trained on)
+    #[arg(long, default_value_t = 10.0)]
+    fps: f32,
     /// Self-conditioning: the network also reads the x̂0 its previous move predicted (half
     /// the training steps run a first pass to make one).
     #[arg(long)]
@@ -239,6 +258,7 @@ fn main() -> anyhow::Result<()> {
         ("--fall", args.fall),
         ("--turn", args.turn),
         ("--graft", args.graft),
+        ("--mirror", args.mirror),
         ("--fall-side", args.fall_side.unwrap_or(0.5)),
         ("--fall-floor", args.fall_floor.unwrap_or(0.0)),
         ("--low-t-share", args.low_t_share),
@@ -293,6 +313,11 @@ fn main() -> anyhow::Result<()> {
         );
     }
     anyhow::ensure!(
+        args.fps.is_finite() && (1.0..=60.0).contains(&args.fps),
+        "--fps {} is not in [1, 60]",
+        args.fps
+    );
+    anyhow::ensure!(
         args.procedural <= 1000,
         "--procedural {} is more seeds than the 1000 allowed",
         args.procedural
@@ -306,6 +331,7 @@ fn main() -> anyhow::Result<()> {
         &args.rigs,
         &args.cache,
         &BuildOptions {
+            fps: args.fps,
             procedural_seeds: args.procedural,
             procedural_repertoire: args.repertoire,
             draco_meshes: args.draco_meshes,
@@ -343,6 +369,7 @@ fn main() -> anyhow::Result<()> {
         name_features: args.names,
         name_dropout: args.name_dropout,
         branch_dropout: args.branch_dropout,
+        clip_length_power: args.clip_length_power,
         extra_ema: args.extra_ema.clone(),
         ..TrainConfig::default()
     };
@@ -389,6 +416,7 @@ fn main() -> anyhow::Result<()> {
     cfg.augment.fall = args.fall;
     cfg.augment.turn = args.turn;
     cfg.augment.graft = args.graft;
+    cfg.augment.mirror = args.mirror;
     cfg.augment.fall_side = args.fall_side;
     cfg.augment.fall_floor = args.fall_floor;
     cfg.augment.yaw = args.yaw_degrees > 0.0;

@@ -89,6 +89,10 @@ pub struct AugmentOptions {
     /// ([`super::graft::random_graft`]): a new topology that keeps a real clip's motion. The
     /// sample loses its mesh features then, as with new proportions.
     pub graft: f32,
+    /// Probability that a sample of a left–right symmetric rig gets its frame mirrored
+    /// ([`super::mirror`]), unless the frame turns the whole body: the shared rigs' falls and
+    /// deaths go to one side ([`usual_fall_sign`]), and a mirror would send them to the other.
+    pub mirror: f32,
 }
 
 impl Default for AugmentOptions {
@@ -108,6 +112,7 @@ impl Default for AugmentOptions {
             fall_floor: None,
             turn: 0.0,
             graft: 0.0,
+            mirror: 0.0,
         }
     }
 }
@@ -393,9 +398,27 @@ pub fn rig_fall(fall: f32, floor: f32, share: f32, mean_share: f32) -> f32 {
         .clamp(0.0, RIG_FALL_CAP.max(fall))
 }
 
+/// Mirrors `sample`'s frame ([`super::mirror::mirror_frame`]) when its rig is left–right
+/// symmetric and the frame does not turn the whole body; returns whether it did.
+pub fn mirror_unless_turned(sample: &mut Sample) -> bool {
+    let Some(map) = super::mirror::mirror_map(&sample.rest, &sample.parents) else {
+        return false;
+    };
+    if super::rigid::is_turned(&sample.rest, sample.offsets.iter().copied()) {
+        return false;
+    }
+    super::mirror::mirror_frame(sample, &map);
+    true
+}
+
 /// Applies the random augmentations of `opts` to `sample` and returns the yaw it applied (the
 /// caller rotates anything else that depends on direction).
 pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -> f32 {
+    // Guarded so that runs without mirroring repeat their old random draws. First, while the
+    // skeleton is still the rig's own and its mirror map holds.
+    if opts.mirror > 0.0 && rng.random::<f32>() < opts.mirror {
+        mirror_unless_turned(sample);
+    }
     let n = sample.rest.len();
     let mut children = vec![0usize; n];
     for p in sample.parents.iter().flatten() {
@@ -509,6 +532,32 @@ mod tests {
             mesh: None,
             names: None,
         }
+    }
+
+    #[test]
+    fn a_mirror_reflects_an_upright_frame_and_leaves_a_fall_alone() {
+        // A root, a spine and a leg to each side; the left foot steps forward.
+        let rest = vec![
+            Vec3::new(0.0, 0.5, 0.0),
+            Vec3::new(0.0, 0.9, 0.0),
+            Vec3::new(0.2, 0.4, 0.0),
+            Vec3::new(-0.2, 0.4, 0.0),
+            Vec3::new(0.25, 0.0, 0.1),
+            Vec3::new(-0.25, 0.0, 0.1),
+        ];
+        let parents = vec![None, Some(0), Some(0), Some(0), Some(2), Some(3)];
+        let mut upright = at_rest(&rest, parents);
+        upright.offsets[4] = Vec3::new(0.0, 0.05, 0.1);
+        let mut s = upright.clone();
+        assert!(mirror_unless_turned(&mut s));
+        assert!(s.offsets[5].distance(Vec3::new(0.0, 0.05, 0.1)) < 1e-6);
+        assert!(s.offsets[4].length() < 1e-6);
+        // The same frame rolled onto its side keeps its side.
+        let mut fallen = upright.clone();
+        fall_pose(&mut fallen, 0.45 * std::f32::consts::PI);
+        let before = fallen.clone();
+        assert!(!mirror_unless_turned(&mut fallen));
+        assert_eq!(fallen, before);
     }
 
     fn chain() -> Sample {

@@ -5,6 +5,7 @@ pub mod augment;
 pub mod builder;
 pub mod graft;
 pub mod manifest;
+pub mod mirror;
 pub mod rigid;
 pub mod split;
 pub mod store;

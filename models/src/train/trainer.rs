@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::ema::Ema;
 use super::optim::{AdamW, AdamWConfig};
 use crate::data::augment::{AugmentOptions, Sample, augment, rig_fall};
-use crate::data::builder::{Dataset, RigRecord};
+use crate::data::builder::{ClipSpan, Dataset, RigRecord};
 use crate::data::rigid::is_turned;
 use crate::data::split::Split;
 use crate::features::{FEATURE_DIM, model_feature_dim, model_features};
@@ -135,6 +135,14 @@ pub struct TrainConfig {
     /// checkpoints load with none.
     #[serde(default)]
     pub extra_ema: Vec<f64>,
+    /// How a row's clip is drawn within its rig ([`draw_frame`]): with probability
+    /// proportional to the clip's length to this power. 0 draws a clip uniformly (a 5-frame
+    /// hit gets as many rows as a 60-frame idle); 1 weighs every frame equally, as `vips-eval`
+    /// weighs a rig's ground truth (on the median rig the two differ by a total variation of
+    /// 0.21); below 0 the short clips weigh more still. At most
+    /// [`MAX_CLIP_LENGTH_POWER`] either way. Older checkpoints load as 0.
+    #[serde(default)]
+    pub clip_length_power: f32,
     /// Topology and yaw augmentation.
     #[serde(skip, default)]
     pub augment: AugmentOptions,
@@ -171,6 +179,7 @@ impl Default for TrainConfig {
             name_dropout: 0.0,
             branch_dropout: 0.0,
             extra_ema: Vec::new(),
+            clip_length_power: 0.0,
             augment: AugmentOptions::default(),
         }
     }
@@ -227,6 +236,46 @@ fn draw_level(cfg: &TrainConfig, turned: bool, levels: u32, rng: &mut ChaCha8Rng
     } else {
         rng.random_range(0..levels)
     }
+}
+
+/// Largest magnitude of [`TrainConfig::clip_length_power`].
+pub const MAX_CLIP_LENGTH_POWER: f32 = 3.0;
+
+/// A frame of a rig with `clips` (not empty, each clip at least one frame long, as the dataset
+/// builder keeps them): a clip with probability proportional to its length to the `power`,
+/// then one of its frames uniformly. Power 0 is a clip uniformly (the draw of every run before
+/// the option, with the same random numbers); 1 is every frame equally likely, drawn as one
+/// integer over all the frames.
+fn draw_frame(clips: &[ClipSpan], power: f32, rng: &mut ChaCha8Rng) -> usize {
+    if power == 1.0 {
+        let total: usize = clips.iter().map(|c| c.len).sum();
+        let mut k = rng.random_range(0..total.max(1));
+        for c in clips {
+            if k < c.len {
+                return c.start + k;
+            }
+            k -= c.len;
+        }
+    } else if power != 0.0 {
+        let weights: Vec<f64> = clips
+            .iter()
+            .map(|c| (c.len.max(1) as f64).powf(f64::from(power)))
+            .collect();
+        let mut u = rng.random::<f64>() * weights.iter().sum::<f64>();
+        // Rounding can leave u at the very end: the last clip takes it.
+        let mut chosen = clips.len() - 1;
+        for (i, w) in weights.iter().enumerate() {
+            if u < *w {
+                chosen = i;
+                break;
+            }
+            u -= w;
+        }
+        let clip = &clips[chosen];
+        return clip.start + rng.random_range(0..clip.len);
+    }
+    let clip = &clips[rng.random_range(0..clips.len())];
+    clip.start + rng.random_range(0..clip.len)
 }
 
 /// Mean and standard deviation of every feature dimension over the training rigs' nodes (the
@@ -405,6 +454,16 @@ impl Trainer {
     pub fn new(ds: &Dataset, mut cfg: TrainConfig, dir: &Path) -> Result<Trainer, TrainError> {
         // Refused before any data is copied or a model built.
         check_extra_ema(&cfg.extra_ema)?;
+        if !cfg.clip_length_power.is_finite() || cfg.clip_length_power.abs() > MAX_CLIP_LENGTH_POWER
+        {
+            return Err(TrainError::Config {
+                field: "clip_length_power",
+                reason: format!(
+                    "{} is not a number in [-{MAX_CLIP_LENGTH_POWER}, {MAX_CLIP_LENGTH_POWER}]",
+                    cfg.clip_length_power
+                ),
+            });
+        }
         let device = Device::Cpu;
         let saved = read_checkpoint_state(&dir.join("checkpoint"))?;
         if let Some(state) = &saved {
@@ -426,6 +485,9 @@ impl Trainer {
         }
         let families: Vec<Vec<usize>> = by_family.into_values().collect();
         let rig_falls = rig_fall_probabilities(&rigs, &families, &cfg.augment);
+        if cfg.augment.mirror > 0.0 {
+            log_mirror_symmetric(&rigs);
+        }
         let want = model_feature_dim(cfg.name_features);
         if cfg.model.feature_dim != want {
             return Err(TrainError::Data(format!(
@@ -551,8 +613,7 @@ impl Trainer {
             let fam = &self.families[rng.random_range(0..self.families.len())];
             let index = fam[rng.random_range(0..fam.len())];
             let rig = &self.rigs[index];
-            let clip = &rig.clips[rng.random_range(0..rig.clips.len())];
-            let frame = clip.start + rng.random_range(0..clip.len);
+            let frame = draw_frame(&rig.clips, self.cfg.clip_length_power, rng);
             let opts = AugmentOptions {
                 fall: self.rig_falls[index],
                 ..self.cfg.augment.clone()
@@ -994,6 +1055,24 @@ pub fn rig_fall_probabilities(
     falls
 }
 
+/// Says how many of the training rigs have a mirror map ([`crate::data::mirror::mirror_map`]),
+/// the ones whose frames `--mirror` can reflect; the others train as they are.
+fn log_mirror_symmetric(rigs: &[RigRecord]) {
+    let symmetric = rigs
+        .iter()
+        .filter(|r| {
+            let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
+            let map = crate::data::mirror::mirror_map(&rest, &r.parents);
+            tracing::debug!(rig = %r.path, symmetric = map.is_some(), "mirror map");
+            map.is_some()
+        })
+        .count();
+    eprintln!(
+        "mirror: {symmetric} of {} training rigs are left-right symmetric",
+        rigs.len()
+    );
+}
+
 /// The mean of per-rig `values` as family-balanced batches see it: the mean over the
 /// non-empty families of each family's mean (0 with no families).
 fn family_mean(families: &[Vec<usize>], values: &[f32]) -> f32 {
@@ -1059,6 +1138,39 @@ fn progress_bar(done: u64, total: u64, width: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_clip_draw_follows_the_length_power() {
+        // A one-frame hit at frame 0 and a nine-frame idle at frames 1..=9.
+        let clips = [
+            ClipSpan {
+                name: "hit".into(),
+                start: 0,
+                len: 1,
+            },
+            ClipSpan {
+                name: "idle".into(),
+                start: 1,
+                len: 9,
+            },
+        ];
+        let share_of_hit = |power: f32| {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let draws: Vec<usize> = (0..4000)
+                .map(|_| draw_frame(&clips, power, &mut rng))
+                .collect();
+            assert!(draws.iter().all(|&f| f < 10), "a frame outside the clips");
+            draws.iter().filter(|&&f| f == 0).count() as f64 / draws.len() as f64
+        };
+        // The hit's share is 1 / (1 + 9^power).
+        for (power, want) in [(1.0, 0.1), (0.0, 0.5), (-1.0, 0.9), (0.5, 0.25)] {
+            let got = share_of_hit(power);
+            assert!(
+                (got - want).abs() < 0.03,
+                "power {power}: hit share {got}, want {want}"
+            );
+        }
+    }
 
     #[test]
     fn timestep_shift_keeps_the_range_and_moves_mass_up() {
