@@ -398,26 +398,39 @@ pub fn rig_fall(fall: f32, floor: f32, share: f32, mean_share: f32) -> f32 {
         .clamp(0.0, RIG_FALL_CAP.max(fall))
 }
 
-/// Mirrors `sample`'s frame ([`super::mirror::mirror_frame`]) when its rig is left–right
-/// symmetric and the frame does not turn the whole body; returns whether it did.
-pub fn mirror_unless_turned(sample: &mut Sample) -> bool {
-    let Some(map) = super::mirror::mirror_map(&sample.rest, &sample.parents) else {
-        return false;
-    };
-    if super::rigid::is_turned(&sample.rest, sample.offsets.iter().copied()) {
+/// Mirrors `sample`'s frame under `map` ([`super::mirror::mirror_map`] of its rest pose and
+/// parents, [`super::mirror::mirror_frame`]) unless the frame turns the whole body; returns
+/// whether it did.
+pub fn mirror_unless_turned(sample: &mut Sample, map: &[usize]) -> bool {
+    if map.len() != sample.rest.len()
+        || super::rigid::is_turned(&sample.rest, sample.offsets.iter().copied())
+    {
         return false;
     }
-    super::mirror::mirror_frame(sample, &map);
+    super::mirror::mirror_frame(sample, map);
     true
 }
 
 /// Applies the random augmentations of `opts` to `sample` and returns the yaw it applied (the
 /// caller rotates anything else that depends on direction).
-pub fn augment(sample: &mut Sample, opts: &AugmentOptions, rng: &mut impl Rng) -> f32 {
-    // Guarded so that runs without mirroring repeat their old random draws. First, while the
-    // skeleton is still the rig's own and its mirror map holds.
-    if opts.mirror > 0.0 && rng.random::<f32>() < opts.mirror {
-        mirror_unless_turned(sample);
+///
+/// `mirror` is the mirror map of the sample's rig ([`super::mirror::mirror_map`]), or `None`
+/// when the rig has none: [`AugmentOptions::mirror`] reflects only rigs that have one. The
+/// caller works the map out once per rig, since it depends only on the rest pose and parents.
+pub fn augment(
+    sample: &mut Sample,
+    opts: &AugmentOptions,
+    mirror: Option<&[usize]>,
+    rng: &mut impl Rng,
+) -> f32 {
+    // Guarded so that runs without mirroring repeat their old random draws; drawn for every
+    // row, symmetric rig or not, so the draws do not depend on which rigs have a map. First,
+    // while the skeleton is still the rig's own and its mirror map holds.
+    if opts.mirror > 0.0
+        && rng.random::<f32>() < opts.mirror
+        && let Some(map) = mirror
+    {
+        mirror_unless_turned(sample, map);
     }
     let n = sample.rest.len();
     let mut children = vec![0usize; n];
@@ -537,26 +550,35 @@ mod tests {
     #[test]
     fn a_mirror_reflects_an_upright_frame_and_leaves_a_fall_alone() {
         // A root, a spine and a leg to each side; the left foot steps forward.
-        let rest = vec![
-            Vec3::new(0.0, 0.5, 0.0),
-            Vec3::new(0.0, 0.9, 0.0),
-            Vec3::new(0.2, 0.4, 0.0),
-            Vec3::new(-0.2, 0.4, 0.0),
-            Vec3::new(0.25, 0.0, 0.1),
-            Vec3::new(-0.25, 0.0, 0.1),
-        ];
-        let parents = vec![None, Some(0), Some(0), Some(0), Some(2), Some(3)];
+        let (rest, parents) = crate::data::mirror::symmetric_test_rig();
+        let map = crate::data::mirror::mirror_map(&rest, &parents).unwrap();
         let mut upright = at_rest(&rest, parents);
         upright.offsets[4] = Vec3::new(0.0, 0.05, 0.1);
         let mut s = upright.clone();
-        assert!(mirror_unless_turned(&mut s));
+        assert!(mirror_unless_turned(&mut s, &map));
         assert!(s.offsets[5].distance(Vec3::new(0.0, 0.05, 0.1)) < 1e-6);
         assert!(s.offsets[4].length() < 1e-6);
+        // Through `augment` at rate 1, with every other change off: the rig's map mirrors the
+        // frame, and a rig without one trains on the frame as it is.
+        let only_mirror = AugmentOptions {
+            yaw: false,
+            drop_leaves: 0.0,
+            insert_mid: 0.0,
+            mirror: 1.0,
+            ..AugmentOptions::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut via = upright.clone();
+        augment(&mut via, &only_mirror, Some(&map), &mut rng);
+        assert_eq!(via, s);
+        let mut without = upright.clone();
+        augment(&mut without, &only_mirror, None, &mut rng);
+        assert_eq!(without, upright);
         // The same frame rolled onto its side keeps its side.
         let mut fallen = upright.clone();
         fall_pose(&mut fallen, 0.45 * std::f32::consts::PI);
         let before = fallen.clone();
-        assert!(!mirror_unless_turned(&mut fallen));
+        assert!(!mirror_unless_turned(&mut fallen, &map));
         assert_eq!(fallen, before);
     }
 
@@ -604,13 +626,13 @@ mod tests {
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let narrow: Vec<f32> = (0..200)
-            .map(|_| augment(&mut chain(), &opts(0.25), &mut rng))
+            .map(|_| augment(&mut chain(), &opts(0.25), None, &mut rng))
             .collect();
         assert!(narrow.iter().all(|y| y.abs() <= 0.25), "{narrow:?}");
         // Both signs, and not all near zero: the range is used, not collapsed.
         assert!(narrow.iter().any(|&y| y > 0.15) && narrow.iter().any(|&y| y < -0.15));
         let full: Vec<f32> = (0..200)
-            .map(|_| augment(&mut chain(), &opts(std::f32::consts::PI), &mut rng))
+            .map(|_| augment(&mut chain(), &opts(std::f32::consts::PI), None, &mut rng))
             .collect();
         assert!(
             full.iter().any(|&y| y > 3.0),
@@ -618,7 +640,7 @@ mod tests {
         );
         // A zero range keeps the asset's facing: the sample comes back unrotated.
         let mut s = chain();
-        assert_eq!(augment(&mut s, &opts(0.0), &mut rng), 0.0);
+        assert_eq!(augment(&mut s, &opts(0.0), None, &mut rng), 0.0);
         assert_eq!(s, chain());
     }
 
@@ -790,7 +812,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..50 {
             let mut s = chain();
-            augment(&mut s, &AugmentOptions::default(), &mut rng);
+            augment(&mut s, &AugmentOptions::default(), None, &mut rng);
             for (i, p) in s.parents.iter().enumerate() {
                 assert!(p.is_none_or(|p| p < i));
             }

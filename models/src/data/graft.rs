@@ -442,13 +442,13 @@ mod tests {
         let grown = (0..200)
             .filter(|_| {
                 let mut s = posed(0.2);
-                augment(&mut s, &opts(0.3), &mut rng);
+                augment(&mut s, &opts(0.3), None, &mut rng);
                 s.rest.len() > 9
             })
             .count();
         assert!((35..=85).contains(&grown), "{grown} of 200 grafted at 0.3");
         let mut s = posed(0.2);
-        augment(&mut s, &opts(0.0), &mut rng);
+        augment(&mut s, &opts(0.0), None, &mut rng);
         assert_eq!(s, posed(0.2));
     }
 }

@@ -71,33 +71,36 @@ pub fn mirror_frame(sample: &mut Sample, map: &[usize]) {
     sample.offsets = offsets;
 }
 
+/// A left–right symmetric test skeleton: a root on the mid-plane, a spine above it and a leg
+/// to each side, each leg of two bones. Its mirror map is `[0, 1, 3, 2, 5, 4]`; node 4 is the
+/// left foot and node 5 the right.
+#[cfg(test)]
+pub(crate) fn symmetric_test_rig() -> (Vec<Vec3>, Vec<Option<usize>>) {
+    let rest = vec![
+        Vec3::new(0.0, 0.5, 0.0),   // 0 root
+        Vec3::new(0.0, 0.8, 0.0),   // 1 spine
+        Vec3::new(0.2, 0.4, 0.0),   // 2 left hip
+        Vec3::new(-0.2, 0.4, 0.0),  // 3 right hip
+        Vec3::new(0.25, 0.0, 0.1),  // 4 left foot
+        Vec3::new(-0.25, 0.0, 0.1), // 5 right foot
+    ];
+    let parents = vec![None, Some(0), Some(0), Some(0), Some(2), Some(3)];
+    (rest, parents)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// A root on the mid-plane, a spine above it and a leg to each side, each leg of two bones.
-    fn symmetric() -> (Vec<Vec3>, Vec<Option<usize>>) {
-        let rest = vec![
-            Vec3::new(0.0, 0.5, 0.0),   // 0 root
-            Vec3::new(0.0, 0.8, 0.0),   // 1 spine
-            Vec3::new(0.2, 0.4, 0.0),   // 2 left hip
-            Vec3::new(-0.2, 0.4, 0.0),  // 3 right hip
-            Vec3::new(0.25, 0.0, 0.1),  // 4 left foot
-            Vec3::new(-0.25, 0.0, 0.1), // 5 right foot
-        ];
-        let parents = vec![None, Some(0), Some(0), Some(0), Some(2), Some(3)];
-        (rest, parents)
-    }
-
     #[test]
     fn a_symmetric_rig_pairs_its_sides_and_keeps_its_midline() {
-        let (rest, parents) = symmetric();
+        let (rest, parents) = symmetric_test_rig();
         assert_eq!(mirror_map(&rest, &parents), Some(vec![0, 1, 3, 2, 5, 4]));
     }
 
     #[test]
     fn an_asymmetric_rig_has_no_map() {
-        let (mut rest, parents) = symmetric();
+        let (mut rest, parents) = symmetric_test_rig();
         // One foot 0.05 further out than the other: five times the tolerance.
         rest[4].x += 0.05;
         assert_eq!(mirror_map(&rest, &parents), None);
@@ -105,7 +108,7 @@ mod tests {
 
     #[test]
     fn partners_must_hang_from_partner_parents() {
-        let (rest, mut parents) = symmetric();
+        let (rest, mut parents) = symmetric_test_rig();
         // The right foot now hangs from the left hip: the positions reflect, the tree does not.
         parents[5] = Some(2);
         assert_eq!(mirror_map(&rest, &parents), None);
@@ -113,7 +116,7 @@ mod tests {
 
     #[test]
     fn coincident_siblings_are_refused_rather_than_paired_twice() {
-        let (mut rest, mut parents) = symmetric();
+        let (mut rest, mut parents) = symmetric_test_rig();
         // A second node at the left foot's spot, under the same hip: the right foot would be
         // the reflection of both.
         rest.push(rest[4]);
@@ -123,7 +126,7 @@ mod tests {
 
     #[test]
     fn mirroring_swaps_the_sides_reflected_and_twice_is_the_identity() {
-        let (rest, parents) = symmetric();
+        let (rest, parents) = symmetric_test_rig();
         let map = mirror_map(&rest, &parents).unwrap();
         // The left foot steps forward and out, the spine leans right.
         let mut offsets = vec![Vec3::ZERO; rest.len()];

@@ -440,6 +440,9 @@ pub struct Trainer {
     /// Each training rig's fall probability (`cfg.augment.fall` for all of them unless
     /// `cfg.augment.fall_floor` is set; see [`rig_fall_probabilities`]).
     rig_falls: Vec<f32>,
+    /// Each training rig's mirror map ([`crate::data::mirror::mirror_map`]), `None` for an
+    /// asymmetric rig; all `None` unless `cfg.augment.mirror` is set.
+    rig_mirrors: Vec<Option<Vec<usize>>>,
     dev: Vec<RigRecord>,
     dir: PathBuf,
     /// Wall seconds spent training so far.
@@ -485,9 +488,11 @@ impl Trainer {
         }
         let families: Vec<Vec<usize>> = by_family.into_values().collect();
         let rig_falls = rig_fall_probabilities(&rigs, &families, &cfg.augment);
-        if cfg.augment.mirror > 0.0 {
-            log_mirror_symmetric(&rigs);
-        }
+        let rig_mirrors = if cfg.augment.mirror > 0.0 {
+            rig_mirror_maps(&rigs)
+        } else {
+            vec![None; rigs.len()]
+        };
         let want = model_feature_dim(cfg.name_features);
         if cfg.model.feature_dim != want {
             return Err(TrainError::Data(format!(
@@ -531,6 +536,7 @@ impl Trainer {
             families,
             rigs,
             rig_falls,
+            rig_mirrors,
             dev,
             dir: dir.to_path_buf(),
             wall_s: 0.0,
@@ -547,14 +553,14 @@ impl Trainer {
     }
 
     /// Turns a stored rig and one of its frames into network inputs: augmented with
-    /// `augment_with`, and with the feature dropouts, when it is given (training rows); as
-    /// stored otherwise (the dev loss).
+    /// `augment_with` (the options and the rig's mirror map), and with the feature dropouts,
+    /// when it is given (training rows); as stored otherwise (the dev loss).
     fn row(
         &self,
         rig: &RigRecord,
         frame: usize,
         rng: &mut ChaCha8Rng,
-        augment_with: Option<&AugmentOptions>,
+        augment_with: Option<(&AugmentOptions, Option<&[usize]>)>,
     ) -> Result<(RigCondition, Vec<Vec3>), TrainError> {
         let train = augment_with.is_some();
         let mut s = Sample {
@@ -571,8 +577,8 @@ impl Trainer {
                 .map(|p| Vec3::from_array(*p))
                 .collect(),
         };
-        if let Some(opts) = augment_with {
-            augment(&mut s, opts, rng);
+        if let Some((opts, mirror)) = augment_with {
+            augment(&mut s, opts, mirror, rng);
             if rng.random::<f32>() < self.cfg.mesh_dropout {
                 s.mesh = None;
             }
@@ -618,7 +624,8 @@ impl Trainer {
                 fall: self.rig_falls[index],
                 ..self.cfg.augment.clone()
             };
-            rows.push(self.row(rig, frame, rng, Some(&opts))?);
+            let mirror = self.rig_mirrors[index].as_deref();
+            rows.push(self.row(rig, frame, rng, Some((&opts, mirror)))?);
         }
         let levels = self.cfg.model.timesteps as u32;
         let t: Vec<u32> = rows
@@ -1055,22 +1062,25 @@ pub fn rig_fall_probabilities(
     falls
 }
 
-/// Says how many of the training rigs have a mirror map ([`crate::data::mirror::mirror_map`]),
-/// the ones whose frames `--mirror` can reflect; the others train as they are.
-fn log_mirror_symmetric(rigs: &[RigRecord]) {
-    let symmetric = rigs
+/// Each rig's mirror map ([`crate::data::mirror::mirror_map`]), `None` for an asymmetric rig:
+/// worked out once, since it depends only on the rest pose and parents. Says how many rigs
+/// have one, the ones whose frames `--mirror` can reflect; the others train as they are.
+fn rig_mirror_maps(rigs: &[RigRecord]) -> Vec<Option<Vec<usize>>> {
+    let maps: Vec<Option<Vec<usize>>> = rigs
         .iter()
-        .filter(|r| {
+        .map(|r| {
             let rest: Vec<Vec3> = r.rest.iter().map(|p| Vec3::from_array(*p)).collect();
             let map = crate::data::mirror::mirror_map(&rest, &r.parents);
             tracing::debug!(rig = %r.path, symmetric = map.is_some(), "mirror map");
-            map.is_some()
+            map
         })
-        .count();
+        .collect();
+    let symmetric = maps.iter().filter(|m| m.is_some()).count();
     eprintln!(
         "mirror: {symmetric} of {} training rigs are left-right symmetric",
         rigs.len()
     );
+    maps
 }
 
 /// The mean of per-rig `values` as family-balanced batches see it: the mean over the
