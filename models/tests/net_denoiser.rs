@@ -4,8 +4,8 @@ mod net_common;
 
 use candle_core::{D, DType, Device, IndexOp, Tensor};
 use models::net::{
-    BranchDropout, Denoiser, DenoiserConfig, EdgeType, HEIGHT_CLASSES, ModelMeta, NetError, Ops,
-    PreparedRig, RelationKinds, RigCondition, RootLinks, weights,
+    BranchDropout, Denoiser, DenoiserConfig, EdgeType, HEIGHT_CLASSES, LATERAL_CLASSES, ModelMeta,
+    NetError, Ops, PreparedRig, RelationKinds, RigCondition, RootLinks, weights,
 };
 use net_common::{
     assert_fused_matches_differentiable, max_abs_diff, noisy_batch as batch, random_model,
@@ -356,6 +356,18 @@ fn every_variable_gets_a_gradient_with_distance_and_height_classes() {
     every_variable_gets_a_gradient_with(cfg, None);
 }
 
+#[test]
+fn every_variable_gets_a_gradient_with_lateral_and_forward_classes() {
+    let cfg = DenoiserConfig {
+        spatial_buckets: 4,
+        height_relations: true,
+        lateral_relations: true,
+        forward_relations: true,
+        ..small_config()
+    };
+    every_variable_gets_a_gradient_with(cfg, None);
+}
+
 /// The loss goes through [`Denoiser::forward_train`]: with `dropout`, with masks of that
 /// rate; with a self-conditioning config, with a random previous estimate.
 fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>) {
@@ -402,9 +414,10 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>
     }
     missing.sort();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
-    // The distance and height classes share their layer's relation tensors with the
-    // topological ones, so check their own rows: random rigs in a unit box have pairs in the
-    // first and the last distance bucket, and far above and far below, at least.
+    // The distance, height, lateral and front-to-back classes share their layer's relation
+    // tensors with the topological ones, so check their own rows: random rigs in a unit box
+    // have pairs in the first and the last distance bucket, far above and far below, on one
+    // side and on opposite sides, and far in front and far behind, at least.
     let kinds = cfg.relation_kinds();
     let topo = RelationKinds::topological(cfg.max_hops, cfg.root_links).count();
     let extra = [
@@ -413,6 +426,16 @@ fn every_variable_gets_a_gradient_with(cfg: DenoiserConfig, dropout: Option<f32>
             "height",
             kinds.height_offset(),
             if kinds.height { HEIGHT_CLASSES } else { 0 },
+        ),
+        (
+            "lateral",
+            kinds.lateral_offset(),
+            if kinds.lateral { LATERAL_CLASSES } else { 0 },
+        ),
+        (
+            "forward",
+            kinds.forward_offset(),
+            if kinds.forward { HEIGHT_CLASSES } else { 0 },
         ),
     ];
     for name in (0..cfg.layers).flat_map(|l| ["rel_q", "rel_k"].map(|s| format!("layers.{l}.{s}")))

@@ -149,6 +149,15 @@ struct Args {
     /// class for how far its second node sits above or below its first.
     #[arg(long)]
     height_relations: bool,
+    /// Lateral relation classes in the attention: every node pair also gets a class for
+    /// whether its two rest positions lie on one side of the mid-plane, on opposite sides,
+    /// or one on it, and whether they are mirror partners.
+    #[arg(long)]
+    lateral_relations: bool,
+    /// Signed rest front-to-back relation classes in the attention: every node pair also
+    /// gets a class for how far its second node sits in front of or behind its first (+Z).
+    #[arg(long)]
+    forward_relations: bool,
     /// Share of rows trained at the lowest noise levels (`--low-t-levels` of them) rather
     /// than at a uniform level.
     #[arg(long, default_value_t = 0.0)]
@@ -390,6 +399,8 @@ fn main() -> anyhow::Result<()> {
     }
     cfg.model.spatial_buckets = args.spatial_buckets;
     cfg.model.height_relations = args.height_relations;
+    cfg.model.lateral_relations = args.lateral_relations;
+    cfg.model.forward_relations = args.forward_relations;
     cfg.model.root_links = if args.root_links == "siblings" {
         RootLinks::Siblings
     } else {

@@ -86,6 +86,18 @@ pub struct DenoiserConfig {
     /// saved before the option existed.
     #[serde(default)]
     pub height_relations: bool,
+    /// Every node pair also gets a lateral relation class: whether the two rest positions lie
+    /// on the same side of the mid-plane, on opposite sides, or one on it, and whether they
+    /// are mirror partners ([`super::relations::lateral_class`]). Off in weights saved
+    /// before the option existed.
+    #[serde(default)]
+    pub lateral_relations: bool,
+    /// Every node pair also gets a relation class for how far the second node's rest
+    /// position sits in front of the first's (+Z, the height classes' edges;
+    /// [`super::relations::RelationKinds::forward`]). Off in weights saved before the option
+    /// existed.
+    #[serde(default)]
+    pub forward_relations: bool,
 }
 
 /// How the attention relates nodes that lie in different trees of a rig's node forest.
@@ -140,6 +152,8 @@ impl Default for DenoiserConfig {
             rigid_input_scale: 0.0,
             spatial_buckets: 0,
             height_relations: false,
+            lateral_relations: false,
+            forward_relations: false,
         }
     }
 }
@@ -226,11 +240,13 @@ impl DenoiserConfig {
             links: self.root_links,
             spatial_buckets: self.spatial_buckets,
             height: self.height_relations,
+            lateral: self.lateral_relations,
+            forward: self.forward_relations,
         }
     }
 
     /// Number of relation classes per node pair: hop distances `0..=max_hops`, the six edge
-    /// types, then the rest-distance buckets and the height classes.
+    /// types, then the rest-distance buckets, the height, lateral and front-to-back classes.
     pub fn relation_classes(&self) -> usize {
         self.relation_kinds().count()
     }

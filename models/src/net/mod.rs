@@ -29,8 +29,8 @@ pub use denoiser::{Denoiser, PreparedRig};
 pub use dropout::BranchDropout;
 pub use layers::Ops;
 pub use relations::{
-    EdgeType, HEIGHT_CLASSES, HEIGHT_EDGES, RelationKinds, RigCondition, height_class,
-    spatial_bucket,
+    EdgeType, HEIGHT_CLASSES, HEIGHT_EDGES, LATERAL_CLASSES, MIDLINE_HALF_WIDTH, RelationKinds,
+    RigCondition, height_class, lateral_class, spatial_bucket,
 };
 pub use weights::{LoadedModel, ModelCard};
 

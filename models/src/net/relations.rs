@@ -1,7 +1,9 @@
 //! Rig conditioning: rest positions, node features and the pairwise relations that the graph
 //! attention consumes (AnyTop / GRPE: hop distance and edge type; optionally a bucket of the
-//! pair's rest-pose distance, [`RelationKinds::spatial_buckets`], and of its signed height
-//! difference, [`RelationKinds::height`]).
+//! pair's rest-pose distance, [`RelationKinds::spatial_buckets`], of its signed height
+//! difference, [`RelationKinds::height`], of its sides of the mid-plane,
+//! [`RelationKinds::lateral`], and of its signed front-to-back difference,
+//! [`RelationKinds::forward`]).
 
 use candle_core::{Device, Tensor};
 
@@ -86,18 +88,51 @@ pub fn height_class(dy: f32) -> usize {
     }
 }
 
+/// Number of lateral classes ([`lateral_class`]).
+pub const LATERAL_CLASSES: usize = 4;
+
+/// Half-width of the mid-plane band, in normalised units (bbox diagonal 1): a rest node with
+/// |x| below this lies on the mid-plane (a spine, a head, a tail), not on a side. Twice the
+/// mirror map's match tolerance, so a mid-plane node that the map pairs with itself is
+/// central here too.
+pub const MIDLINE_HALF_WIDTH: f32 = 2.0 * crate::data::mirror::MIRROR_MATCH_TOLERANCE;
+
+/// The lateral class of a pair whose rest positions have lateral coordinates `xi` and `xj`
+/// (glTF rigs face +Z, so x is left–right and the mid-plane is x = 0), `partners` when j is
+/// i's mirror partner ([`crate::data::mirror::mirror_map`]) and not i itself:
+/// 0 when either lies on the mid-plane ([`MIDLINE_HALF_WIDTH`]; NaN counts as on it),
+/// 1 both on the same side, 2 on opposite sides, 3 mirror partners (first match wins, so
+/// partners are 3 wherever they sit).
+pub fn lateral_class(xi: f32, xj: f32, partners: bool) -> usize {
+    let sided = |x: f32| x.abs() >= MIDLINE_HALF_WIDTH;
+    if partners {
+        3
+    } else if !(sided(xi) && sided(xj)) {
+        0
+    } else if (xi > 0.0) == (xj > 0.0) {
+        1
+    } else {
+        2
+    }
+}
+
 /// Which relation classes the attention reads for every ordered node pair (i, j): its hop
 /// distance clipped at `max_hops` (classes `0..=max_hops`), its edge type (the next
 /// [`EdgeType::COUNT`]) and, when `spatial_buckets > 0`, the bucket of the distance between
 /// the two rest positions ([`spatial_bucket`], the next `spatial_buckets` classes) and, when
 /// `height` is set, the signed height of j's rest position above i's ([`height_class`], the
-/// last [`HEIGHT_CLASSES`]).
+/// next [`HEIGHT_CLASSES`]), when `lateral` is set, the sides of the mid-plane the two lie on
+/// ([`lateral_class`], the next [`LATERAL_CLASSES`]), and when `forward` is set, how far j's
+/// rest position sits in front of i's (+Z; [`height_class`]'s edges along z, the last
+/// [`HEIGHT_CLASSES`]).
 ///
 /// Why the distance: hops see only the hierarchy, and some rigs hang bones that move
 /// together far apart in it (IK foot bones under the root sit on the leg's end, 1 hop from the
 /// root and many from the leg). Nearness in the rest pose is the same kind of fact on every
 /// skeleton. Why the height: the distance is symmetric, so it cannot say which of two near
 /// bones is the foot on the ground; up is the one direction every normalised rig shares.
+/// Why the sides and the front: a gait's phases go by limb pairs, left against right and fore
+/// against hind, and neither the hierarchy nor the distance says which limb is whose partner.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RelationKinds {
     /// Hop distances are clipped here.
@@ -108,6 +143,10 @@ pub struct RelationKinds {
     pub spatial_buckets: usize,
     /// Adds the signed rest-height classes.
     pub height: bool,
+    /// Adds the lateral (mid-plane side and mirror-partner) classes.
+    pub lateral: bool,
+    /// Adds the signed rest front-to-back classes.
+    pub forward: bool,
 }
 
 impl RelationKinds {
@@ -118,17 +157,23 @@ impl RelationKinds {
             links,
             spatial_buckets: 0,
             height: false,
+            lateral: false,
+            forward: false,
         }
     }
 
     /// Number of relation classes R.
     pub fn count(&self) -> usize {
-        self.height_offset() + self.height_count()
+        self.forward_offset() + if self.forward { HEIGHT_CLASSES } else { 0 }
     }
 
-    /// Classes per pair: 2, plus one each for the distance and the height.
+    /// Classes per pair: 2, plus one each for the distance, the height, the sides and the
+    /// front.
     pub fn per_pair(&self) -> usize {
-        2 + usize::from(self.spatial_buckets > 0) + usize::from(self.height)
+        2 + usize::from(self.spatial_buckets > 0)
+            + usize::from(self.height)
+            + usize::from(self.lateral)
+            + usize::from(self.forward)
     }
 
     /// Index of the first distance class: after the hop and edge-type classes.
@@ -141,8 +186,14 @@ impl RelationKinds {
         self.spatial_offset() + self.spatial_buckets
     }
 
-    fn height_count(&self) -> usize {
-        if self.height { HEIGHT_CLASSES } else { 0 }
+    /// Index of the first lateral class: after the height classes.
+    pub fn lateral_offset(&self) -> usize {
+        self.height_offset() + if self.height { HEIGHT_CLASSES } else { 0 }
+    }
+
+    /// Index of the first front-to-back class: after the lateral classes.
+    pub fn forward_offset(&self) -> usize {
+        self.lateral_offset() + if self.lateral { LATERAL_CLASSES } else { 0 }
     }
 }
 
@@ -340,21 +391,49 @@ impl RigCondition {
         (hop.min(max_hops), edge)
     }
 
+    /// Every node's mirror partner ([`crate::data::mirror::mirror_map`] of the rest pose),
+    /// `None` for an asymmetric rig: what the lateral classes' partner class reads. Worked
+    /// out once per table, not per pair, as the map is O(n²).
+    fn mirror_partners(&self, kinds: RelationKinds) -> Option<Vec<usize>> {
+        if !kinds.lateral {
+            return None;
+        }
+        let rest: Vec<glam::Vec3> = self.rest.iter().map(|&p| glam::Vec3::from(p)).collect();
+        crate::data::mirror::mirror_map(&rest, &self.parents)
+    }
+
     /// The relation classes of pair (i, j): `[hop class, max_hops + 1 + edge type, then the
-    /// distance class and the height class when present]`; only the first
-    /// [`RelationKinds::per_pair`] are meaningful (the rest are 0).
-    fn classes(&self, i: usize, j: usize, kinds: RelationKinds) -> [usize; 4] {
+    /// distance, height, lateral and front-to-back classes when present]`; only the first
+    /// [`RelationKinds::per_pair`] are meaningful (the rest are 0). `partners` is
+    /// [`Self::mirror_partners`].
+    fn classes(
+        &self,
+        i: usize,
+        j: usize,
+        kinds: RelationKinds,
+        partners: Option<&[usize]>,
+    ) -> [usize; 6] {
         let (hop, edge) = self.pair(i, j, kinds.max_hops, kinds.links);
         let (a, b) = (self.rest[i], self.rest[j]);
-        let mut out = [hop, kinds.max_hops + 1 + edge as usize, 0, 0];
+        let mut out = [hop, kinds.max_hops + 1 + edge as usize, 0, 0, 0, 0];
         let mut next = 2;
+        let mut push = |class: usize| {
+            out[next] = class;
+            next += 1;
+        };
         if kinds.spatial_buckets > 0 {
             let d2: f32 = (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum();
-            out[next] = kinds.spatial_offset() + spatial_bucket(d2.sqrt(), kinds.spatial_buckets);
-            next += 1;
+            push(kinds.spatial_offset() + spatial_bucket(d2.sqrt(), kinds.spatial_buckets));
         }
         if kinds.height {
-            out[next] = kinds.height_offset() + height_class(b[1] - a[1]);
+            push(kinds.height_offset() + height_class(b[1] - a[1]));
+        }
+        if kinds.lateral {
+            let partner = i != j && partners.is_some_and(|m| m.get(i) == Some(&j));
+            push(kinds.lateral_offset() + lateral_class(a[0], b[0], partner));
+        }
+        if kinds.forward {
+            push(kinds.forward_offset() + height_class(b[2] - a[2]));
         }
         out
     }
@@ -383,9 +462,10 @@ impl RigCondition {
         let r = kinds.count();
         let mut q = vec![0f32; n * r * n];
         let mut k = vec![0f32; n * r * n];
+        let partners = self.mirror_partners(kinds);
         for i in 0..n {
             for j in 0..n {
-                for &c in &self.classes(i, j, kinds)[..kinds.per_pair()] {
+                for &c in &self.classes(i, j, kinds, partners.as_deref())[..kinds.per_pair()] {
                     q[(i * r + c) * n + j] = 1.0;
                     k[(j * r + c) * n + i] = 1.0;
                 }
@@ -413,10 +493,11 @@ impl RigCondition {
         let n = self.n;
         let per = kinds.per_pair();
         let mut out = Vec::with_capacity(n * n * per);
+        let partners = self.mirror_partners(kinds);
         for p in 0..n * n {
             // Classes are below 255, checked above.
             out.extend(
-                self.classes(p / n, p % n, kinds)[..per]
+                self.classes(p / n, p % n, kinds, partners.as_deref())[..per]
                     .iter()
                     .map(|&c| c as u8),
             );
