@@ -353,8 +353,9 @@ impl Denoiser {
             token = (token + in_f.forward(cond.features_tensor())?)?;
         }
         let kinds = self.cfg.relation_kinds();
-        let (rel_query, rel_key) = cond.relation_tables(kinds)?;
+        // One classification of every pair feeds both the tables and the fused index.
         let classes = cond.relation_index(kinds)?;
+        let (rel_query, rel_key) = cond.tables_from_index(&classes, kinds)?;
         Ok(PreparedRig {
             n,
             token,

@@ -453,22 +453,41 @@ impl RigCondition {
 
     /// The relation multi-hot tables for the attention, each `[n, R, n]` with
     /// R = [`RelationKinds::count`] classes (hop one-hot, edge-type one-hot, then the
-    /// distance and height one-hots when present; every pair has exactly [`RelationKinds::per_pair`]
-    /// ones):
+    /// distance, height, lateral and front-to-back one-hots when present; every pair has
+    /// exactly [`RelationKinds::per_pair`] ones). Errors when the kinds have more than 255
+    /// classes, as the fused attention's class index does:
     /// - `query[i, r, j]` = 1 when pair (i, j) has class r (used as a batch over i);
     /// - `key[j, r, i]`   = 1 when pair (i, j) has class r (used as a batch over j).
     pub fn relation_tables(&self, kinds: RelationKinds) -> Result<(Tensor, Tensor), NetError> {
-        let n = self.n;
-        let r = kinds.count();
+        self.tables_from_index(&self.relation_index(kinds)?, kinds)
+    }
+
+    /// The multi-hot tables of [`Self::relation_tables`], spread out of an index already
+    /// worked out by [`Self::relation_index`] for the same `kinds`, so that a caller needing
+    /// both (the denoiser's prepare) classifies every pair, and builds the mirror map, once.
+    pub(crate) fn tables_from_index(
+        &self,
+        index: &[u8],
+        kinds: RelationKinds,
+    ) -> Result<(Tensor, Tensor), NetError> {
+        let (n, r, per) = (self.n, kinds.count(), kinds.per_pair());
+        if index.len() != n * n * per {
+            return Err(NetError::Input {
+                field: "relation_index",
+                msg: format!(
+                    "{} class entries, expected {n}x{n} pairs x {per} classes",
+                    index.len()
+                ),
+            });
+        }
         let mut q = vec![0f32; n * r * n];
         let mut k = vec![0f32; n * r * n];
-        let partners = self.mirror_partners(kinds);
-        for i in 0..n {
-            for j in 0..n {
-                for &c in &self.classes(i, j, kinds, partners.as_deref())[..kinds.per_pair()] {
-                    q[(i * r + c) * n + j] = 1.0;
-                    k[(j * r + c) * n + i] = 1.0;
-                }
+        for (p, pair) in index.chunks_exact(per).enumerate() {
+            let (i, j) = (p / n, p % n);
+            for &c in pair {
+                let c = usize::from(c);
+                q[(i * r + c) * n + j] = 1.0;
+                k[(j * r + c) * n + i] = 1.0;
             }
         }
         let device = self.rest_t.device();
