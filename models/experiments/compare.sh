@@ -5,7 +5,9 @@
 #
 # Prints each table's headline `vips` row (the geometric-mean FSD ratio, spread, precision,
 # recall, bone error), then the per-rig FSD ratio of every table with its change against the
-# first. Experiments since session 4 were read this way; keeping the script in the tree
+# first. With WITHOUT=RIG in the environment it also prints each table's geometric mean over
+# the rigs other than RIG (to see how much of a change one fragile rig carries). Experiments
+# since session 4 were read this way; keeping the script in the tree
 # means the next comparison does not start from a hand-written awk line.
 #
 # Column layout (fields split on '|'): 2 rig, 4 method, 6 FSD ratio, 8 spread, 9 precision,
@@ -34,7 +36,7 @@ done
 
 echo
 echo "per rig (FSD ratio; change against $1):"
-awk -F'|' '
+awk -F'|' -v without="${WITHOUT:-}" '
     FNR == 1 { file++ ; name[file] = FILENAME }
     $4 ~ /^ vips $/ {
         rig = $2; gsub(/ /, "", rig)
@@ -53,4 +55,17 @@ awk -F'|' '
             }
             print line
         }
+        if (without == "") { exit }
+        line = sprintf("  %-16s", "without " without)
+        for (k = 1; k <= file; k++) {
+            logs = 0; count = 0
+            for (i = 1; i <= n; i++) {
+                rig = order[i]
+                if (rig == without || ratio[k, rig] == "") { continue }
+                logs += log(ratio[k, rig]); count++
+            }
+            g[k] = exp(logs / count)
+            line = line sprintf(k == 1 ? " %.4f" : "   %.4f (%+.1f%%)", g[k], (g[k] / g[1] - 1) * 100)
+        }
+        print line
     }' "$@"
