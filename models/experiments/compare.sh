@@ -15,16 +15,9 @@
 # column to the left: 5 ratio, 7 spread, 8 precision, 9 recall, 11 bone error.
 set -euo pipefail
 
-if [ "$#" -lt 2 ]; then
-    echo "usage: $0 REFERENCE.md OTHER.md [OTHER.md ...]" >&2
-    exit 2
-fi
-for f in "$@"; do
-    if ! grep -q '^| vips |' "$f"; then
-        echo "$f: no headline '| vips |' row; is it a vips-eval table?" >&2
-        exit 1
-    fi
-done
+# shellcheck source=tables.sh
+source "$(dirname "$0")/tables.sh"
+check_tables 2 "REFERENCE.md OTHER.md [OTHER.md ...]" "$@"
 
 echo "headline (geometric-mean FSD ratio over the rigs):"
 for f in "$@"; do

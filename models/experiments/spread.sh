@@ -15,16 +15,9 @@
 # headline row ('| vips |') has its ratio in field 5.
 set -euo pipefail
 
-if [ "$#" -lt 3 ]; then
-    echo "usage: $0 REF_SEED1.md REF_SEED2.md OTHER.md [OTHER.md ...]" >&2
-    exit 2
-fi
-for f in "$@"; do
-    if ! grep -q '^| vips |' "$f"; then
-        echo "$f: no headline '| vips |' row; is it a vips-eval table?" >&2
-        exit 1
-    fi
-done
+# shellcheck source=tables.sh
+source "$(dirname "$0")/tables.sh"
+check_tables 3 "REF_SEED1.md REF_SEED2.md OTHER.md [OTHER.md ...]" "$@"
 
 echo "per rig (FSD ratio over $# tables; the reference is the first two):"
 awk -F'|' '
